@@ -1,0 +1,19 @@
+"""Test-wide JAX set-up: fake CPU devices and the persistent compilation cache.
+
+Must run before any JAX computation initialises the backend (jax_stack.md §2, §7).
+"""
+
+import os
+
+import jax
+
+N_FAKE_DEVICES = 4
+jax.config.update("jax_num_cpu_devices", N_FAKE_DEVICES)
+jax.config.update("jax_platforms", "cpu")
+
+_cache = os.environ.get(
+    "COMPOSE_JAX_TEST_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "compose_jax_jit")
+)
+jax.config.update("jax_compilation_cache_dir", _cache)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
