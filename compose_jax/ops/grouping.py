@@ -1,0 +1,165 @@
+"""Neighbour search and grouping: ball query, exact kNN, gathers, 3-NN interpolation."""
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from compose_jax.ops._types import Neighbors
+from compose_jax.ops._validate import (
+    check_array,
+    check_mask,
+    check_points,
+    check_positive_int,
+    pairwise_sq_dists,
+    safe_sqrt,
+)
+
+
+def gather_points(values: jax.Array, idx: jax.Array) -> jax.Array:
+    """Per-example gather along the point axis.
+
+    Args:
+      values: (B, N, C) any dtype, per-point values (e.g. xyz with C=3, or features).
+      idx: (B, ...) int, indices in [0, N) (negative indices are not allowed: no -1 sentinels).
+
+    Returns:
+      (B, ..., C) ``values[b, idx[b, ...]]``.
+    """
+    b, _, c = check_array("values", values, (None, None, None))
+    if jnp.ndim(idx) < 1 or jnp.shape(idx)[0] != b:
+        raise ValueError(f"idx must have shape (B={b}, ...), got shape {jnp.shape(idx)}")
+    if not jnp.issubdtype(jnp.result_type(idx), jnp.integer):
+        raise ValueError(f"idx must be an integer array, got dtype {jnp.result_type(idx)}")
+    flat = jnp.reshape(idx, (b, -1, 1))
+    out = jnp.take_along_axis(values, flat, axis=1, mode="clip")
+    return jnp.reshape(out, (*jnp.shape(idx), c))
+
+
+def group_relative(points: jax.Array, centers: jax.Array, idx: jax.Array) -> jax.Array:
+    """Neighbour coordinates relative to their centre, as PointNet++ grouping feeds its MLPs.
+
+    Args:
+      points: (B, N, 3) float, the searched cloud.
+      centers: (B, M, 3) float, the centres.
+      idx: (B, M, K) int, neighbour indices into ``points`` (e.g. ``Neighbors.idx``).
+
+    Returns:
+      (B, M, K, 3) ``points[idx] - centers[:, :, None]`` (not divided by the radius).
+    """
+    b, _, _ = check_points("points", points)
+    _, m, _ = check_points("centers", centers, batch=b)
+    check_array("idx", idx, (b, m, None))
+    return gather_points(points, idx) - centers[:, :, None, :]
+
+
+def ball_query(
+    points: jax.Array,
+    centers: jax.Array,
+    *,
+    radius: float,
+    max_neighbors: int,
+    mask: jax.Array | None = None,
+) -> Neighbors:
+    """The first ``max_neighbors`` points within ``radius`` of each centre, in index order.
+
+    Matches the PointNet++ ``ball_query`` kernel: points with ``d^2 < radius^2`` are taken in index
+    order (not nearest first); unfilled slots repeat the first hit; a centre with no hit gets index
+    0 everywhere. Unlike the kernel, ``Neighbors.mask`` tells real hits from padding, so a centre
+    with no neighbour has an all-False mask row.
+
+    Args:
+      points: (B, N, 3) float, the searched cloud.
+      centers: (B, M, 3) float, the query centres.
+      radius: static float > 0.
+      max_neighbors: static int K >= 1.
+      mask: optional (B, N) bool, True for real points of ``points``.
+
+    Returns:
+      Neighbors with idx (B, M, K) int32, dists (B, M, K) squared distances, mask (B, M, K) bool.
+    """
+    b, n, _ = check_points("points", points)
+    check_points("centers", centers, batch=b)
+    k = check_positive_int("max_neighbors", max_neighbors)
+    if not float(radius) > 0:
+        raise ValueError(f"radius must be > 0, got {radius!r}")
+    mask = check_mask("mask", mask, (b, n))
+    d2 = pairwise_sq_dists(centers, points)  # (B, M, N)
+    hit = (d2 < jnp.asarray(radius, d2.dtype) ** 2) & mask[:, None, :]
+    count = jnp.cumsum(hit.astype(jnp.int32), axis=-1)  # (B, M, N), non-decreasing
+    # The j-th hit (0-based) sits at the first position where the running count reaches j + 1:
+    # cumsum + searchsorted, the fastest CPU form measured (jax_stack.md §8).
+    targets = jnp.arange(1, k + 1, dtype=jnp.int32)
+    search = jax.vmap(jax.vmap(lambda c: jnp.searchsorted(c, targets, side="left")))
+    idx = search(count).astype(jnp.int32)  # (B, M, K); == N where there is no such hit
+    valid = targets[None, None, :] <= count[..., -1:]
+    first = jnp.where(valid[..., :1], idx[..., :1], 0)
+    idx = jnp.where(valid, idx, first)
+    dists = jnp.take_along_axis(d2, idx, axis=-1)
+    return Neighbors(idx=idx, dists=dists, mask=valid)
+
+
+def knn_points(
+    queries: jax.Array, points: jax.Array, *, k: int, mask: jax.Array | None = None
+) -> Neighbors:
+    """Exact k nearest neighbours, ascending squared distance (ties: lower index first).
+
+    Args:
+      queries: (B, M, 3) float, query points.
+      points: (B, N, 3) float, the searched cloud.
+      k: static int K >= 1, at most N.
+      mask: optional (B, N) bool, True for real points of ``points``.
+
+    Returns:
+      Neighbors with idx (B, M, K) int32, dists (B, M, K) float squared distances and mask
+      (B, M, K) bool. If a cloud has fewer than K valid points, the missing slots repeat the
+      nearest neighbour with mask False (all slots index 0 and mask False if none is valid).
+    """
+    b, m, _ = check_points("queries", queries)
+    _, n, _ = check_points("points", points, batch=b)
+    k = check_positive_int("k", k, maximum=n)
+    mask = check_mask("mask", mask, (b, n))
+    d2 = pairwise_sq_dists(queries, points)
+    neg = jnp.where(mask[:, None, :], -d2, -jnp.inf)
+    # lax.top_k beat a stable sort (20x) and k rounds of argmin (4x) at B=24, N=1024, M=64,
+    # K=16/32 on the project CPU; it returns the lower index first among ties.
+    _, idx = lax.top_k(neg, k)
+    valid = jnp.arange(k)[None, None, :] < jnp.sum(mask, axis=1)[:, None, None]
+    idx = jnp.where(valid, idx, jnp.where(valid[..., :1], idx[..., :1], 0)).astype(jnp.int32)
+    dists = jnp.take_along_axis(d2, idx, axis=-1)
+    return Neighbors(idx=idx, dists=dists, mask=valid)
+
+
+def three_nn_interpolate(
+    unknown: jax.Array,
+    known: jax.Array,
+    known_features: jax.Array,
+    *,
+    known_mask: jax.Array | None = None,
+) -> jax.Array:
+    """Inverse-distance interpolation from the 3 nearest known points (PointNet++ FP layers).
+
+    Weights are ``w_i = 1 / (d_i + 1e-8)`` normalised over the (up to) 3 nearest valid known
+    points, with ``d_i`` the Euclidean distance (architecture.md §2). Gradients flow to the
+    features and to both point sets; the distance uses a square root with a zero derivative at
+    coincident points, so they stay finite there.
+
+    Args:
+      unknown: (B, N, 3) float, where to interpolate.
+      known: (B, M, 3) float, points carrying features.
+      known_features: (B, M, C) float, features of ``known``.
+      known_mask: optional (B, M) bool, True for real known points. With fewer than 3 valid
+        points, only the valid ones are used; with none the result is 0.
+
+    Returns:
+      (B, N, C) interpolated features.
+    """
+    b, _, _ = check_points("unknown", unknown)
+    _, m, _ = check_points("known", known, batch=b)
+    check_array("known_features", known_features, (b, m, None), floating=True)
+    known_mask = check_mask("known_mask", known_mask, (b, m))
+    nb = knn_points(unknown, known, k=min(3, m), mask=known_mask)
+    dist = safe_sqrt(nb.dists)
+    w = jnp.where(nb.mask, 1.0 / (dist + 1e-8), 0.0)
+    w = w / jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(w.dtype).tiny)
+    feats = gather_points(known_features, nb.idx)  # (B, N, 3, C)
+    return jnp.einsum("bnk,bnkc->bnc", w, feats, precision=lax.Precision.HIGHEST)
