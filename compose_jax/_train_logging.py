@@ -1,0 +1,133 @@
+"""metrics.jsonl, config.json and the training-curve PNG (private; host 0 writes them)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = ["MetricsWriter", "plot_curves", "read_metrics", "write_config_json"]
+
+
+def _is_writer() -> bool:
+    return jax.process_index() == 0
+
+
+def _plain(value: Any) -> Any:
+    """JSON-safe scalar: numpy/jax scalars to float/int, non-finite floats to None."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    value = float(np.asarray(value))
+    return value if math.isfinite(value) else None
+
+
+def write_config_json(config_dict: dict, workdir: str) -> str:
+    """Write `workdir/config.json` (host 0 only); returns its path."""
+    path = os.path.join(workdir, "config.json")
+    if _is_writer():
+        os.makedirs(workdir, exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(config_dict, f, indent=2, sort_keys=True)
+    return path
+
+
+class MetricsWriter:
+    """Append-only `metrics.jsonl`: one JSON object per line, `{"split", "step", ...scalars}`.
+
+    Rows for steps at or after `resume_step` left by an interrupted run are dropped on opening,
+    so a resumed run does not leave duplicated steps in the file.
+    """
+
+    def __init__(self, workdir: str, *, resume_step: int = 0):
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        if not _is_writer():
+            return
+        os.makedirs(workdir, exist_ok=True)
+        if os.path.exists(self.path):
+            kept = [r for r in read_metrics(self.path) if r.get("step", 0) <= resume_step]
+            with open(self.path, "w") as f:
+                f.writelines(json.dumps(r) + "\n" for r in kept)
+
+    def write(self, split: str, step: int, scalars: dict) -> None:
+        if not _is_writer():
+            return
+        row = {"split": split, "step": int(step), **{k: _plain(v) for k, v in scalars.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+def read_metrics(path: str) -> list[dict]:
+    """All complete rows of a metrics.jsonl (a torn last line from a killed run is skipped)."""
+    rows = []
+    with open(path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+def plot_curves(metrics_path: str, png_path: str) -> None:
+    """Training curves from metrics.jsonl: train/val loss, each loss term, grad norm and lr."""
+    if not _is_writer() or not os.path.exists(metrics_path):
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(metrics_path)
+    train = [r for r in rows if r.get("split") == "train"]
+    val = [r for r in rows if r.get("split") == "val"]
+    if not train:
+        return
+    skip = {
+        "split",
+        "step",
+        "lr",
+        "grad_norm",
+        "skipped",
+        "nonfinite_total",
+        "nonfinite_streak",
+        "step_time_s",
+        "steps_per_s",
+        "loss",
+        "first_step_s",
+    }
+    terms = sorted({k for r in train for k in r if k not in skip})
+
+    def series(rs, key):
+        pts = [(r["step"], r[key]) for r in rs if r.get(key) is not None]
+        return ([p[0] for p in pts], [p[1] for p in pts]) if pts else ([], [])
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    ax = axes[0]
+    ax.plot(*series(train, "loss"), label="train")
+    if val:
+        ax.plot(*series(val, "loss"), "o-", label="val")
+    ax.set(title="total loss", xlabel="step", yscale="log")
+    ax.legend()
+    ax = axes[1]
+    for key in terms:
+        ax.plot(*series(train, key), label=key)
+    ax.set(title="loss terms (train)", xlabel="step", yscale="log")
+    if terms:
+        ax.legend(fontsize=7)
+    ax = axes[2]
+    ax.plot(*series(train, "grad_norm"), label="grad norm")
+    ax.set(title="grad norm / lr", xlabel="step", yscale="log")
+    twin = ax.twinx()
+    twin.plot(*series(train, "lr"), color="tab:orange", label="lr")
+    twin.set_ylabel("lr")
+    fig.tight_layout()
+    tmp = png_path + ".tmp.png"
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, png_path)  # readers never see a half-written PNG

@@ -1,0 +1,146 @@
+"""The jitted train and eval steps (private; see compose_jax.train).
+
+A loss function here has the signature
+
+    loss_fn(model, batch, key) -> (per_example_total (B,) float32, terms {name: (B,) float32})
+
+(the shape `compose_loss` returns); the step takes the mean over the global batch. The model is
+rebuilt inside the traced function with `nnx.merge(..., copy=True)` (jax_stack.md §3: without the
+copy, BatchNorm's statistics update fails with a TraceContextError).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from compose_jax._train_state import TrainState
+
+__all__ = ["LossFn", "make_eval_step", "make_train_step", "replicate", "step_key"]
+
+LossFn = Callable[[nnx.Module, dict, jax.Array], tuple[jax.Array, dict]]
+
+
+def step_key(seed: int, step: jax.Array) -> jax.Array:
+    """The random key of training step `step`: fold_in(key(seed), step), independent of history."""
+    return jax.random.fold_in(jax.random.key(seed), step)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """Place every array of `tree` on all devices of `mesh` (PartitionSpec())."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def _mean_terms(terms: dict) -> dict:
+    return {name: jnp.mean(value) for name, value in terms.items()}
+
+
+def make_train_step(
+    graphdef: nnx.GraphDef,
+    tx: optax.GradientTransformation,
+    loss_fn: LossFn,
+    schedule: optax.Schedule,
+    *,
+    seed: int,
+    mesh: Mesh,
+    wrap: Callable | None = None,
+) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+    """The one jitted `(state, batch) -> (state, metrics)` function.
+
+    Forward in training mode, loss, gradients, the optax update and the new BatchNorm statistics,
+    all in one XLA program. The state is replicated on `mesh` and donated; the batch is expected
+    sharded along "data" (the gradient all-reduce is inserted by XLA's sharding propagation).
+
+    A step whose loss or global gradient norm is not finite changes nothing but the counters:
+    params, optimiser state and statistics keep their old values (`jnp.where`), `step` advances
+    (so the data and key sequences stay aligned), `nonfinite_streak` grows by one and resets on the
+    next good step. The caller decides when a streak is too long.
+
+    Args:
+      graphdef: the model's static structure (from `create_train_state`).
+      tx: the optimiser.
+      loss_fn: see the module docstring.
+      schedule: the learning-rate schedule, only to report `lr` (evaluated at the update count).
+      seed: base of the per-step keys (`step_key`).
+      mesh: the device mesh; the state keeps a replicated sharding on it.
+      wrap: optional function wrapper applied before `jax.jit` (tests use
+        `chex.assert_max_traces(n=1)`).
+
+    Returns:
+      step(state, batch) -> (new_state, metrics); metrics are () float32 arrays: `loss`, every loss
+      term, `grad_norm`, `lr`, `skipped` (1.0 for a skipped step), `nonfinite_streak`.
+    """
+
+    def train_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+        key = step_key(seed, state.step)
+
+        def objective(params):
+            model = nnx.merge(graphdef, params, state.rest, copy=True)
+            model.train()
+            total, terms = loss_fn(model, batch, key)
+            _, _, new_rest = nnx.split(model, nnx.Param, ...)
+            return jnp.mean(total), (_mean_terms(terms), new_rest)
+
+        (loss, (terms, new_rest)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+        grad_norm = optax.tree.norm(grads)
+        ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        updates, new_opt = tx.update(grads, state.opt_state, state.params)
+        new_params = optax.apply_updates(state.params, updates)
+
+        def keep_if_bad(new, old):
+            return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+
+        streak = jnp.where(ok, 0, state.nonfinite_streak + 1).astype(jnp.int32)
+        new_state = TrainState(
+            step=state.step + 1,
+            params=keep_if_bad(new_params, state.params),
+            rest=keep_if_bad(new_rest, state.rest),
+            opt_state=keep_if_bad(new_opt, state.opt_state),
+            nonfinite_streak=streak,
+            nonfinite_total=state.nonfinite_total + (~ok).astype(jnp.int32),
+        )
+        metrics = {
+            "loss": loss,
+            **terms,
+            "grad_norm": grad_norm,
+            "lr": jnp.asarray(schedule(state.step - state.nonfinite_total), jnp.float32),
+            "skipped": (~ok).astype(jnp.float32),
+            "nonfinite_streak": streak,
+        }
+        return new_state, metrics
+
+    fn = wrap(train_step) if wrap is not None else train_step
+    repl = NamedSharding(mesh, PartitionSpec())
+    return jax.jit(fn, donate_argnums=(0,), out_shardings=(repl, repl))
+
+
+def make_eval_step(
+    graphdef: nnx.GraphDef, eval_fn: Callable[[nnx.Module, dict], dict], *, mesh: Mesh
+) -> Callable[[TrainState, dict], dict]:
+    """Jitted `(state, batch) -> {name: sum over the batch, "count": B}` in inference mode.
+
+    Sums (not means) so that the loop can average over batches of any size; they come back
+    replicated, so every host can read them (per-example arrays would be split over hosts).
+
+    Args:
+      graphdef: the model's static structure.
+      eval_fn: `eval_fn(model, batch) -> {name: (B,) float32}` per-example metrics (losses and
+        pose errors from one forward pass), run with BatchNorm in eval mode.
+      mesh: the device mesh.
+    """
+
+    def eval_step(state: TrainState, batch: dict) -> dict:
+        model = nnx.merge(graphdef, state.params, state.rest, copy=True)
+        model.eval()
+        per_example = eval_fn(model, batch)
+        sums = {k: jnp.sum(v.astype(jnp.float32)) for k, v in per_example.items()}
+        count = next(iter(per_example.values())).shape[0]
+        return sums | {"count": jnp.asarray(count, jnp.float32)}
+
+    return jax.jit(eval_step, out_shardings=NamedSharding(mesh, PartitionSpec()))
