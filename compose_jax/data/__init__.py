@@ -1,0 +1,36 @@
+"""Category-level data: procedural shapes and scenes, NOCS / HouseCat6D readers, a CAMERA25
+writer, augmentation, OccAug and the host-side batch iterator (numpy only; no JAX here, so worker
+processes never initialise it). Sharding onto devices lives in ``compose_jax.sharding``.
+"""
+
+from compose_jax.data._constants import (
+    BATCH_KEYS,
+    CAMERA25_INTRINSICS,
+    CATEGORIES,
+    HOUSECAT_CATEGORIES,
+    HOUSECAT_SYMMETRIC_IDS,
+    MIN_VALID_PIXELS,
+    MUG_ID,
+    NOCS_IMAGE_SIZE,
+    PRIOR_EXTENTS,
+    REAL275_INTRINSICS,
+    RGB_KEYS,
+    SPLITS,
+    SYMMETRIC_IDS,
+    resolve_intrinsics,
+)
+from compose_jax.data.augment import augment_sample, jitter_colour, occlude_mask
+from compose_jax.data.pipeline import BatchIterator, collate
+from compose_jax.data.procedural import ProceduralDataset
+from compose_jax.data.safe_pickle import UnsafePickleError, safe_load, safe_loads
+from compose_jax.data.sample import crop_window, extract_points, make_sample, mask_bbox
+from compose_jax.data.shapes import make_shape, sample_model_points, shape_instance_id
+
+__all__ = [
+    "BATCH_KEYS", "CAMERA25_INTRINSICS", "CATEGORIES", "HOUSECAT_CATEGORIES",
+    "HOUSECAT_SYMMETRIC_IDS", "MIN_VALID_PIXELS", "MUG_ID", "NOCS_IMAGE_SIZE", "PRIOR_EXTENTS",
+    "REAL275_INTRINSICS", "RGB_KEYS", "SPLITS", "SYMMETRIC_IDS", "BatchIterator",
+    "ProceduralDataset", "UnsafePickleError", "augment_sample", "collate", "crop_window",
+    "extract_points", "jitter_colour", "make_sample", "make_shape", "mask_bbox", "occlude_mask",
+    "resolve_intrinsics", "safe_load", "safe_loads", "sample_model_points", "shape_instance_id",
+]

@@ -1,0 +1,125 @@
+"""The procedural category-level dataset: frames rendered on the fly, a sample per instance.
+
+Every dataset in ``compose_jax.data`` follows one small protocol used by ``BatchIterator``:
+``num_items`` (int, or None for an endless stream) and ``load_item(index, epoch)`` returning
+``(samples, skipped)``: a list of sample dicts (batch-table keys, no batch axis) and the number of
+instances skipped for having <= 16 valid pixels. ``load_item`` is a pure function of
+(dataset settings, index, epoch), numpy only, and the dataset object pickles cheaply, so worker
+processes can rebuild any item exactly.
+"""
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from compose_jax.data._constants import SPLITS, resolve_intrinsics
+from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.sample import extract_points, make_sample
+from compose_jax.data.scenes import cached_shape, make_scene
+from compose_jax.data.shapes import sample_model_points
+
+_SAMPLE_TAG = 7
+
+
+@functools.lru_cache(maxsize=1024)
+def cached_model_points(category, instance_id, num_points):
+    """Canonical model points of a shape instance, memoised per process."""
+    return sample_model_points(cached_shape(category, instance_id), num_points)
+
+
+def split_id_of(split):
+    if split not in SPLITS:
+        raise ValueError(f"split: expected one of {tuple(SPLITS)}, got {split!r}")
+    return SPLITS[split]
+
+
+@dataclasses.dataclass(frozen=True)
+class ProceduralDataset:
+    """Procedural frames (``scenes.make_scene``) turned into per-instance samples.
+
+    Frame ``index`` of split ``split`` is drawn from ``default_rng([seed, split_id, index])``;
+    point sampling, OccAug and augmentation from ``default_rng([seed, split_id, index, epoch, 7])``.
+    Shape instances come from disjoint per-split pools (``shapes.shape_instance_id``).
+
+    Attributes:
+      split: "train", "val" or "test".
+      seed: int dataset seed.
+      num_frames: frames per epoch, or None for an endless stream.
+      image_size: (H, W); 480x640 by default (CAMERA25).
+      intrinsics: "camera25", "real275" or (fx, fy, cx, cy) for image_size.
+      num_points / num_model_points: points per partial cloud / per model.
+      crop_size: RGB crop side (contract: 224); used when with_rgb.
+      augment: training augmentation (defaults to split == "train").
+      occlusion: OccAug fraction (0 = off; the paper's test setting is 0.25).
+    """
+
+    split: str = "train"
+    seed: int = 0
+    num_frames: int | None = None
+    image_size: tuple = (480, 640)
+    intrinsics: object = "camera25"
+    num_points: int = 1024
+    num_model_points: int = 1024
+    crop_size: int = 224
+    with_rgb: bool = False
+    min_objects: int = 1
+    max_objects: int = 4
+    num_shapes: int | None = None
+    augment: bool | None = None
+    occlusion: float = 0.0
+    depth_noise: bool = True
+
+    def __post_init__(self):
+        split_id_of(self.split)
+        if self.num_frames is not None and self.num_frames <= 0:
+            raise ValueError(f"num_frames: expected > 0 or None, got {self.num_frames}")
+        if len(self.image_size) != 2 or min(self.image_size) < 16:
+            raise ValueError(f"image_size: expected (H, W) >= 16, got {self.image_size}")
+
+    @property
+    def num_items(self):
+        return self.num_frames
+
+    @property
+    def k(self):
+        return resolve_intrinsics(self.intrinsics, self.image_size)
+
+    @property
+    def pool_size(self):
+        if self.num_shapes is not None:
+            return int(self.num_shapes)
+        return 800 if self.split == "train" else 100
+
+    def frame(self, index):
+        """Render frame ``index`` (a ``scenes.Frame``)."""
+        sid = split_id_of(self.split)
+        rng = np.random.default_rng([int(self.seed), sid, int(index)])
+        return make_scene(rng, split_id=sid, num_shapes=self.pool_size, intrinsics=self.k,
+                          image_size=tuple(self.image_size), min_objects=self.min_objects,
+                          max_objects=self.max_objects, depth_noise=self.depth_noise,
+                          with_color=self.with_rgb)
+
+    def load_item(self, index, epoch=0):
+        """Samples of every visible instance of frame ``index``; returns (samples, skipped)."""
+        frame = self.frame(index)
+        rng = np.random.default_rng([int(self.seed), split_id_of(self.split), int(index),
+                                     int(epoch), _SAMPLE_TAG])
+        augment = (self.split == "train") if self.augment is None else self.augment
+        samples, skipped = [], 0
+        for inst in frame.instances:
+            mask = frame.mask == inst.mask_id
+            if self.occlusion > 0:
+                mask = occlude_mask(mask, rng, fraction=self.occlusion)
+            ext = extract_points(frame.depth, mask, frame.intrinsics, rng,
+                                 num_points=self.num_points, crop_size=self.crop_size,
+                                 color=frame.color if self.with_rgb else None)
+            if ext is None:
+                skipped += 1
+                continue
+            model = cached_model_points(inst.category, inst.shape.instance_id, self.num_model_points)
+            sample = make_sample(ext, category=inst.category, rotation=inst.rotation,
+                                 translation=inst.translation, size=inst.size,
+                                 model_points=model, handle_visible=inst.handle_visible)
+            samples.append(augment_sample(sample, rng) if augment else sample)
+        return samples, skipped

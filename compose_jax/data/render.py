@@ -1,0 +1,167 @@
+"""Depth, instance-mask, NOCS-map and colour rendering by ray casting (trimesh + embreex).
+
+Only the pixels inside the union of the objects' projected boxes are ray cast against the object
+meshes (embree BVH, jax_stack.md §9); the support plane is intersected analytically everywhere.
+Camera frame is OpenCV's: x right, y down, z forward; a pixel (u, v) looks along
+((u - cx) / fx, (v - cy) / fy, 1), so the hit's z is the depth.
+"""
+
+import functools
+from typing import NamedTuple
+
+import numpy as np
+import trimesh
+
+
+class RenderedObject(NamedTuple):
+    """An object placed in the camera frame: y = scale * rotation @ x + translation."""
+
+    vertices: np.ndarray  # (V, 3) float64 canonical vertices
+    faces: np.ndarray  # (F, 3) int
+    part_ids: np.ndarray  # (F,) int8
+    face_albedo: np.ndarray  # (F, 3) float32 in [0, 1]
+    rotation: np.ndarray  # (3, 3) float64
+    translation: np.ndarray  # (3,) float64
+    scale: float
+
+
+class Render(NamedTuple):
+    depth: np.ndarray  # (H, W) float32 metres, 0 = no surface
+    mask: np.ndarray  # (H, W) int16, 0 background, i + 1 for object i
+    coord: np.ndarray  # (H, W, 3) float32 canonical coordinates of object pixels (0 elsewhere)
+    color: np.ndarray | None  # (H, W, 3) uint8 RGB (None without colour)
+    part_pixels: np.ndarray  # (num_objects,) int64 pixels showing part 1 of each object
+
+
+def _project_box(obj, k, image_size):
+    """Pixel rectangle [v0, u0, v1, u1) covering the object's projected bbox, or None."""
+    lo, hi = obj.vertices.min(0), obj.vertices.max(0)
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
+    cam = obj.scale * corners @ obj.rotation.T + obj.translation
+    if np.any(cam[:, 2] <= 1e-3):
+        return (0, 0, image_size[0], image_size[1])
+    u = k[0] * cam[:, 0] / cam[:, 2] + k[2]
+    v = k[1] * cam[:, 1] / cam[:, 2] + k[3]
+    box = (int(np.floor(v.min())) - 1, int(np.floor(u.min())) - 1,
+           int(np.ceil(v.max())) + 2, int(np.ceil(u.max())) + 2)
+    box = (max(box[0], 0), max(box[1], 0), min(box[2], image_size[0]), min(box[3], image_size[1]))
+    return box if box[2] > box[0] and box[3] > box[1] else None
+
+
+def _shade(albedo, normals, dirs, light, ambient):
+    """Lambert + ambient shading. albedo (P, 3), normals (P, 3), dirs (P, 3) view rays."""
+    n = normals * np.where(np.sum(normals * dirs, 1, keepdims=True) > 0, -1.0, 1.0)
+    lam = np.clip(n @ light, 0.0, None)[:, None]
+    return albedo * (ambient + (1.0 - ambient) * lam)
+
+
+def render_scene(objects, k, image_size, *, plane, light, ambient=0.35, max_depth=3.0,
+                 with_color=True):
+    """Ray cast objects standing on a plane.
+
+    Args:
+      objects: sequence of ``RenderedObject``.
+      k: (4,) float (fx, fy, cx, cy).
+      image_size: (H, W).
+      plane: (normal (3,), offset float, colour_fn) with plane points x satisfying n·x = offset in
+        the camera frame; colour_fn maps (P, 3) camera points to (P, 3) albedo.
+      light: (3,) float unit vector towards the light, camera frame.
+      with_color: shade the colour image (skipped for depth-only data: ``color`` is then None).
+    Returns:
+      ``Render``.
+    """
+    h, w = image_size
+    depth = np.zeros((h, w), np.float64)
+    mask = np.zeros((h, w), np.int16)
+    coord = np.zeros((h, w, 3), np.float32)
+    color = np.zeros((h, w, 3), np.float32) if with_color else None
+    part_pixels = np.zeros(len(objects), np.int64)
+    dirs = _pixel_rays(tuple(float(x) for x in k), (h, w))
+
+    normal, offset, colour_fn = plane
+    denom = dirs @ normal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_plane = np.where(np.abs(denom) > 1e-9, offset / denom, 0.0)
+    plane_hit = (z_plane > 0) & (z_plane < max_depth)
+    depth[plane_hit] = z_plane[plane_hit]
+    if with_color:
+        pts = dirs[plane_hit] * z_plane[plane_hit, None]
+        color[plane_hit] = _shade(colour_fn(pts), np.broadcast_to(normal, pts.shape),
+                                  dirs[plane_hit], light, ambient)
+        # background beyond the plane: a dim vertical gradient
+        vv = np.broadcast_to(np.arange(h)[:, None], (h, w))
+        color[~plane_hit] = (0.25 + 0.2 * vv[~plane_hit, None] / h) * np.array([0.8, 0.85, 1.0])
+
+    boxes = [_project_box(o, k, image_size) for o in objects]
+    live = [i for i, b in enumerate(boxes) if b is not None]
+    if live:
+        v0 = min(boxes[i][0] for i in live)
+        u0 = min(boxes[i][1] for i in live)
+        v1 = max(boxes[i][2] for i in live)
+        u1 = max(boxes[i][3] for i in live)
+        verts, faces, owner, offset_f = [], [], [], 0
+        for i in live:
+            o = objects[i]
+            verts.append(o.scale * o.vertices @ o.rotation.T + o.translation)
+            faces.append(o.faces + offset_f)
+            owner.append(np.full(len(o.faces), i))
+            offset_f += len(o.vertices)
+        mesh = trimesh.Trimesh(np.vstack(verts), np.vstack(faces), process=False)
+        owner = np.concatenate(owner)
+        first_face = np.cumsum([0] + [len(objects[i].faces) for i in live])
+        rays = dirs[v0:v1, u0:u1].reshape(-1, 3)
+        tri, ray, loc = mesh.ray.intersects_id(
+            np.zeros_like(rays), rays, multiple_hits=False, return_locations=True
+        )
+        if len(tri):
+            rv, ru = np.divmod(ray, u1 - u0)
+            rv, ru = rv + v0, ru + u0
+            z = loc[:, 2]
+            keep = (z < depth[rv, ru]) | ~plane_hit[rv, ru]
+            tri, rv, ru, loc, z = tri[keep], rv[keep], ru[keep], loc[keep], z[keep]
+            obj_of_hit = owner[tri]
+            depth[rv, ru] = z
+            mask[rv, ru] = obj_of_hit + 1
+            albedo = np.zeros((len(tri), 3))
+            for slot, i in enumerate(live):
+                sel = obj_of_hit == i
+                o = objects[i]
+                local = tri[sel] - first_face[slot]
+                albedo[sel] = o.face_albedo[local]
+                coord[rv[sel], ru[sel]] = (loc[sel] - o.translation) @ o.rotation / o.scale
+                part_pixels[i] = int(np.sum(o.part_ids[local] == 1))
+            if with_color:
+                normals = mesh.face_normals[tri]
+                color[rv, ru] = _shade(albedo, normals, dirs[rv, ru], light, ambient)
+    color8 = (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8) if with_color else None
+    return Render(depth.astype(np.float32), mask, coord, color8, part_pixels)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(k, image_size):
+    """(H, W, 3) float64 ray directions with unit z for intrinsics k = (fx, fy, cx, cy)."""
+    h, w = image_size
+    vv, uu = np.mgrid[0:h, 0:w]
+    dirs = np.stack([(uu - k[2]) / k[0], (vv - k[3]) / k[1], np.ones((h, w))], -1)
+    dirs.setflags(write=False)
+    return dirs
+
+
+def corrupt_depth(depth, rng, *, noise_m=0.001, quad_noise=0.0015, dropout=0.01, edge_drop=0.5):
+    """Sensor-like depth: Gaussian noise growing with z², mm quantisation, missing pixels.
+
+    Args:
+      depth: (H, W) float32 metres, 0 = missing.
+      rng: numpy Generator.
+    Returns:
+      (H, W) float32 corrupted depth (0 = missing).
+    """
+    valid = depth > 0
+    sigma = noise_m + quad_noise * depth.astype(np.float64) ** 2
+    noisy = depth + rng.standard_normal(depth.shape) * sigma
+    noisy = np.round(noisy * 1000.0) / 1000.0
+    gy = np.abs(np.diff(depth, axis=0, prepend=depth[:1]))
+    gx = np.abs(np.diff(depth, axis=1, prepend=depth[:, :1]))
+    edges = (np.maximum(gx, gy) > 0.02) & (rng.random(depth.shape) < edge_drop)
+    drop = rng.random(depth.shape) < dropout
+    return np.where(valid & ~edges & ~drop & (noisy > 0), noisy, 0.0).astype(np.float32)

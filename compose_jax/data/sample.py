@@ -1,0 +1,130 @@
+"""Per-instance training samples from a depth frame (shared by the generator and the readers).
+
+Follows the peers' recipe (architecture.md §3, §9): square crop window from the instance box,
+valid pixels = instance mask ∧ depth > 0 inside the window, ``num_points`` pixels drawn (with
+replacement when fewer), back-projected to metric camera points; instances with
+``MIN_VALID_PIXELS`` or fewer valid pixels are skipped.
+"""
+
+import numpy as np
+from PIL import Image
+
+from compose_jax.data._constants import IMAGENET_MEAN, IMAGENET_STD, MIN_VALID_PIXELS
+
+
+def mask_bbox(mask):
+    """[y1, x1, y2, x2] (y2/x2 exclusive) int32 of a (H, W) bool mask, or None when empty."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return None
+    return np.array([rows[0], cols[0], rows[-1] + 1, cols[-1] + 1], np.int32)
+
+
+def crop_window(bbox, image_size):
+    """AG-Pose's square crop: side (max(h, w) // 40 + 1) * 40 capped, centred, kept inside.
+
+    Args:
+      bbox: (4,) int [y1, x1, y2, x2], exclusive ends.
+      image_size: (H, W).
+    Returns:
+      (4,) int [y1, x1, y2, x2] of the window.
+    """
+    h, w = image_size
+    y1, x1, y2, x2 = (int(v) for v in bbox)
+    side = min((max(y2 - y1, x2 - x1) // 40 + 1) * 40, 440, h, w)
+    cy, cx = (y1 + y2) // 2, (x1 + x2) // 2
+    wy = min(max(cy - side // 2, 0), h - side)
+    wx = min(max(cx - side // 2, 0), w - side)
+    return np.array([wy, wx, wy + side, wx + side])
+
+
+def backproject(depth, rows, cols, intrinsics):
+    """Pixels -> camera points. depth (H, W) float metres; rows/cols (P,) int; returns (P, 3)."""
+    fx, fy, cx, cy = intrinsics
+    z = depth[rows, cols].astype(np.float64)
+    return np.stack([(cols - cx) * z / fx, (rows - cy) * z / fy, z], -1)
+
+
+def rgb_crop(color, window, crop_size):
+    """Resize an RGB window bilinearly to (S, S, 3) float32, ImageNet-normalised."""
+    y1, x1, y2, x2 = window
+    img = Image.fromarray(np.ascontiguousarray(color[y1:y2, x1:x2]))
+    img = img.resize((crop_size, crop_size), Image.BILINEAR)
+    return ((np.asarray(img, np.float32) / 255.0) - IMAGENET_MEAN) / IMAGENET_STD
+
+
+def extract_points(depth, inst_mask, intrinsics, rng, *, num_points, crop_size=None, color=None):
+    """Sample one instance's partial cloud (and the RGB crop when ``color`` is given).
+
+    Args:
+      depth: (H, W) float32 metres, 0 = missing.
+      inst_mask: (H, W) bool instance mask (after any occlusion augmentation).
+      intrinsics: (4,) float fx, fy, cx, cy.
+      rng: numpy Generator.
+      num_points: points to draw.
+      crop_size: side S of the RGB crop (needed with ``color``).
+      color: optional (H, W, 3) uint8 RGB image.
+    Returns:
+      dict with points (num_points, 3) float32, bbox (4,) int32, and with colour rgb (S, S, 3)
+      float32 and choose (num_points,) int32; None when the instance has <= MIN_VALID_PIXELS
+      valid pixels.
+    """
+    if depth.shape != inst_mask.shape:
+        raise ValueError(f"inst_mask: expected shape {depth.shape} like depth, got {inst_mask.shape}")
+    bbox = mask_bbox(inst_mask)
+    if bbox is None:
+        return None
+    window = crop_window(bbox, depth.shape)
+    y1, x1, y2, x2 = window
+    valid = inst_mask[y1:y2, x1:x2] & (depth[y1:y2, x1:x2] > 0)
+    flat = np.flatnonzero(valid)
+    if len(flat) <= MIN_VALID_PIXELS:
+        return None
+    pick = rng.choice(flat, num_points, replace=len(flat) < num_points)
+    side = y2 - y1
+    r, c = np.divmod(pick, x2 - x1)
+    points = backproject(depth, r + y1, c + x1, intrinsics)
+    out = {"points": points.astype(np.float32), "bbox": bbox}
+    if color is not None:
+        if crop_size is None:
+            raise ValueError("crop_size: required when color is given")
+        ratio = crop_size / side
+        out["rgb"] = rgb_crop(color, window, crop_size)
+        rr = np.minimum(np.floor(r * ratio), crop_size - 1).astype(np.int64)
+        cc = np.minimum(np.floor(c * ratio), crop_size - 1).astype(np.int64)
+        out["choose"] = (rr * crop_size + cc).astype(np.int32)
+    return out
+
+
+def make_sample(extracted, *, category, rotation, translation, size, model_points, handle_visible):
+    """Complete an ``extract_points`` result into a batch-table sample (CONTRACTS.md).
+
+    Args:
+      extracted: dict from ``extract_points``.
+      category: int 0..5.
+      rotation: (3, 3) float canonical -> camera rotation.
+      translation: (3,) float metres.
+      size: (3,) float metric extents; scale = ‖size‖.
+      model_points: (P, 3) float canonical model points M (unit bbox diagonal).
+      handle_visible: bool.
+    """
+    rotation = np.asarray(rotation, np.float64)
+    translation = np.asarray(translation, np.float64).reshape(3)
+    size = np.asarray(size, np.float64).reshape(3)
+    if rotation.shape != (3, 3):
+        raise ValueError(f"rotation: expected (3, 3), got {rotation.shape}")
+    scale = float(np.linalg.norm(size))
+    model_points = np.asarray(model_points, np.float64)
+    sample = dict(extracted)
+    sample.update(
+        category=np.int32(category),
+        rotation=rotation.astype(np.float32),
+        translation=translation.astype(np.float32),
+        size=size.astype(np.float32),
+        scale=np.float32(scale),
+        model_points=model_points.astype(np.float32),
+        model_obs=(scale * model_points @ rotation.T + translation).astype(np.float32),
+        handle_visible=np.bool_(handle_visible),
+        bbox=np.asarray(extracted["bbox"], np.int32),
+    )
+    return sample

@@ -1,0 +1,192 @@
+"""Procedural category-level scenes: objects on a support plane seen from the upper hemisphere.
+
+World frame: plane y = 0, +y up. Objects stand upright (canonical +y = world up) with a random
+yaw, metric scale drawn per category (``SCALE_RANGE``), no two footprints overlapping. The camera
+(OpenCV convention) sits on the upper hemisphere and looks at the objects. Everything is drawn from
+one numpy Generator, so a frame is a pure function of its seed.
+"""
+
+import functools
+from typing import NamedTuple
+
+import numpy as np
+
+from compose_jax.data import render as _render
+from compose_jax.data._constants import CATEGORIES, MUG_ID, SCALE_RANGE
+from compose_jax.data.shapes import Shape, make_shape, shape_instance_id
+
+
+class Instance(NamedTuple):
+    category: int
+    shape: Shape
+    rotation: np.ndarray  # (3, 3) float64, canonical -> camera
+    translation: np.ndarray  # (3,) float64 metres
+    scale: float  # bbox diagonal in metres
+    size: np.ndarray  # (3,) float64 metric extents
+    handle_visible: bool
+    mask_id: int  # value of this instance in Frame.mask
+
+
+class Frame(NamedTuple):
+    depth: np.ndarray  # (H, W) float32 metres, noisy, 0 = missing
+    depth_clean: np.ndarray  # (H, W) float32 metres, before sensor corruption
+    mask: np.ndarray  # (H, W) int16, 0 background
+    coord: np.ndarray  # (H, W, 3) float32 canonical (NOCS - 0.5) coordinates
+    color: np.ndarray | None  # (H, W, 3) uint8 RGB, None when rendered without colour
+    intrinsics: np.ndarray  # (4,) float64 fx, fy, cx, cy
+    instances: tuple
+
+
+@functools.lru_cache(maxsize=512)
+def cached_shape(category, instance_id):
+    """``make_shape`` memoised per process (shapes repeat across frames)."""
+    return make_shape(category, instance_id)
+
+
+def _hsv_to_rgb(hsv):
+    h, s, v = hsv[..., 0] * 6.0, hsv[..., 1], hsv[..., 2]
+    i = np.floor(h).astype(int) % 6
+    f = h - np.floor(h)
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    table = np.stack([np.stack(c, -1) for c in
+                      ([v, t, p], [q, v, p], [p, v, t], [p, q, v], [t, p, v], [v, p, q])])
+    return np.take_along_axis(table, i[None, ..., None].repeat(3, -1), 0)[0]
+
+
+def _random_colour(rng, n=1):
+    hsv = np.stack([rng.random(n), rng.uniform(0.15, 0.9, n), rng.uniform(0.25, 0.95, n)], -1)
+    return _hsv_to_rgb(hsv)
+
+
+def _face_albedo(shape, rng):
+    """Per-face albedo: base colour, optional bands / checker texture, distinct part colour."""
+    mesh = shape.mesh
+    centre = mesh.triangles_center
+    base, second = _random_colour(rng, 2)
+    kind = rng.integers(3)
+    freq = rng.uniform(6, 24)
+    if kind == 0:
+        pattern = np.sin(freq * centre[:, 1] + rng.uniform(0, 6.3)) > 0
+    elif kind == 1:
+        az = np.arctan2(centre[:, 2], centre[:, 0])
+        pattern = (np.floor(az * freq / 6.3) + np.floor(centre[:, 1] * freq)) % 2 == 0
+    else:
+        pattern = np.zeros(len(centre), bool)
+    albedo = np.where(pattern[:, None], second, base)
+    if rng.random() < 0.7:
+        albedo[shape.part_ids == 1] = _random_colour(rng)[0]
+    return albedo.astype(np.float32)
+
+
+def _rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _place(rng, shapes, scales):
+    """Non-overlapping footprint centres on the plane; drops objects that do not fit."""
+    placed = []
+    for shape, scale in zip(shapes, scales):
+        radius = 0.5 * scale * np.hypot(shape.extents[0], shape.extents[2])
+        for _ in range(30):
+            p = rng.uniform(-0.3, 0.3, 2)
+            if all(np.hypot(*(p - q)) > radius + r + 0.01 for q, r in placed):
+                placed.append((p, radius))
+                break
+        else:
+            placed.append(None)
+    return placed
+
+
+def _camera(rng, centre, spread):
+    """World->camera rotation (rows = camera axes) and camera position."""
+    elev = np.deg2rad(rng.uniform(25.0, 70.0))
+    az = rng.uniform(0, 2 * np.pi)
+    dist = rng.uniform(0.55, 0.95) + 1.2 * spread
+    pos = centre + dist * np.array([np.cos(elev) * np.sin(az), np.sin(elev), np.cos(elev) * np.cos(az)])
+    target = centre + rng.normal(0, 0.02, 3)
+    fwd = (target - pos) / np.linalg.norm(target - pos)
+    right = np.cross(fwd, [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    roll = np.deg2rad(rng.normal(0, 4.0))
+    c, s = np.cos(roll), np.sin(roll)
+    right, down = c * right + s * down, -s * right + c * down
+    return np.stack([right, down, fwd]), pos
+
+
+def _plane_colour_fn(rng, r_cw, cam_pos):
+    a, b = _random_colour(rng, 2) * 0.6 + 0.2
+    freq = rng.uniform(4, 20)
+    wood = rng.random() < 0.5
+
+    def colour(points_cam):
+        world = points_cam @ r_cw + cam_pos
+        if wood:
+            t = 0.5 + 0.5 * np.sin(freq * world[:, 0] + 2 * np.sin(3 * world[:, 2]))
+        else:
+            t = ((np.floor(world[:, 0] * freq / 2) + np.floor(world[:, 2] * freq / 2)) % 2)
+        return a + (b - a) * t[:, None]
+
+    return colour
+
+
+def make_scene(rng, *, split_id, num_shapes, intrinsics, image_size, min_objects=1,
+               max_objects=4, depth_noise=True, handle_min_pixels=4, with_color=True):
+    """Draw and render one procedural frame.
+
+    Args:
+      rng: numpy Generator (the frame is a pure function of its state).
+      split_id: 0 train, 1 val, 2 test; selects the disjoint shape-instance pool.
+      num_shapes: shapes per category in the split's pool.
+      intrinsics: (4,) float fx, fy, cx, cy for ``image_size``.
+      image_size: (H, W).
+      with_color: render the colour image (``Frame.color`` is None otherwise; the random draws
+        are the same either way, so depth, masks and poses do not depend on it).
+    Returns:
+      ``Frame``.
+    """
+    if not 1 <= min_objects <= max_objects:
+        raise ValueError(f"min_objects/max_objects: expected 1 <= min <= max, got {min_objects}, {max_objects}")
+    n = int(rng.integers(min_objects, max_objects + 1))
+    cats = rng.integers(0, len(CATEGORIES), n)
+    shapes = [cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes)))) for c in cats]
+    scales = [float(rng.uniform(*SCALE_RANGE[c])) for c in cats]
+    spots = _place(rng, shapes, scales)
+    keep = [i for i, s in enumerate(spots) if s is not None]
+    world = []
+    for i in keep:
+        r_wo = _rot_y(rng.uniform(0, 2 * np.pi))
+        t_wo = np.array([spots[i][0][0], scales[i] * shapes[i].extents[1] / 2, spots[i][0][1]])
+        world.append((r_wo, t_wo))
+    centres = np.array([t for _, t in world])
+    spread = float(np.max(np.linalg.norm(centres[:, [0, 2]] - centres[:, [0, 2]].mean(0), axis=1)))
+    r_cw, cam_pos = _camera(rng, centres.mean(0), spread)
+    objects, poses = [], []
+    for slot, i in enumerate(keep):
+        r = r_cw @ world[slot][0]
+        t = r_cw @ (world[slot][1] - cam_pos)
+        poses.append((r, t))
+        objects.append(_render.RenderedObject(shapes[i].mesh.vertices, shapes[i].mesh.faces,
+                                              shapes[i].part_ids, _face_albedo(shapes[i], rng),
+                                              r, t, scales[i]))
+    normal = r_cw @ np.array([0.0, 1.0, 0.0])
+    plane = (normal, float(normal @ (r_cw @ -cam_pos)), _plane_colour_fn(rng, r_cw, cam_pos))
+    light_w = np.array([rng.normal(0, 0.5), 1.0, rng.normal(0, 0.5)])
+    light = r_cw @ (light_w / np.linalg.norm(light_w))
+    out = _render.render_scene(objects, intrinsics, image_size, plane=plane, light=light,
+                               ambient=float(rng.uniform(0.25, 0.5)), with_color=with_color)
+    gain, noise_rng = rng.uniform(0.8, 1.2), np.random.default_rng(rng.integers(2**63))
+    color = None
+    if with_color:
+        color = out.color.astype(np.float32) * gain + noise_rng.normal(0, 2.0, out.color.shape)
+        color = np.clip(color, 0, 255).astype(np.uint8)
+    depth = _render.corrupt_depth(out.depth, rng) if depth_noise else out.depth
+    instances = []
+    for slot, i in enumerate(keep):
+        c = int(cats[i])
+        vis = bool(out.part_pixels[slot] >= handle_min_pixels) if c == MUG_ID else True
+        instances.append(Instance(c, shapes[i], poses[slot][0], poses[slot][1], scales[i],
+                                  scales[i] * shapes[i].extents, vis, slot + 1))
+    return Frame(depth, out.depth, out.mask, out.coord, color, np.asarray(intrinsics, np.float64),
+                 tuple(instances))
