@@ -1,0 +1,78 @@
+"""The ComPose network in Flax NNX (used through the functional boundary, see ``functional``).
+
+Public API: ``ComPoseConfig`` (+ ``rgbd_config``, ``tiny_config``, ``ablation_config``),
+``ComPose``, ``ComPoseOutput``, ``create_model``, ``split_model``, ``forward``, ``loss_kwargs``;
+the building blocks (attention functions, layers, PointNet++, image encoders) are re-exported for
+reuse.
+"""
+
+from compose_jax.models.attention import multi_head_attention, scaled_dot_product_attention
+from compose_jax.models.completion import Completion, KeypointCompletion
+from compose_jax.models.compose import ComPose, ComPoseOutput, NocsHead
+from compose_jax.models.config import (
+    ABLATIONS,
+    COMPLETION_STRATEGIES,
+    ComPoseConfig,
+    ablation_config,
+    rgbd_config,
+    tiny_config,
+)
+from compose_jax.models.functional import (
+    count_params,
+    create_model,
+    forward,
+    loss_kwargs,
+    split_model,
+)
+from compose_jax.models.image_encoder import (
+    IMAGE_ENCODERS,
+    SmallCNN,
+    gather_pixel_features,
+    register_image_encoder,
+)
+from compose_jax.models.layers import (
+    MLP,
+    CrossAttentionBlock,
+    FeedForward,
+    MultiHeadAttention,
+    PositionEmbedding,
+    SelfAttentionBlock,
+)
+from compose_jax.models.pointnet2 import PointNet2MSG, SetAbstractionMSG, SharedMLP
+from compose_jax.models.relation import GeometricRelationEncoder, GeometricRelationLayer
+
+__all__ = [
+    "ABLATIONS",
+    "COMPLETION_STRATEGIES",
+    "IMAGE_ENCODERS",
+    "MLP",
+    "ComPose",
+    "ComPoseConfig",
+    "ComPoseOutput",
+    "Completion",
+    "CrossAttentionBlock",
+    "FeedForward",
+    "GeometricRelationEncoder",
+    "GeometricRelationLayer",
+    "KeypointCompletion",
+    "MultiHeadAttention",
+    "NocsHead",
+    "PointNet2MSG",
+    "PositionEmbedding",
+    "SelfAttentionBlock",
+    "SetAbstractionMSG",
+    "SharedMLP",
+    "SmallCNN",
+    "ablation_config",
+    "count_params",
+    "create_model",
+    "forward",
+    "gather_pixel_features",
+    "loss_kwargs",
+    "multi_head_attention",
+    "register_image_encoder",
+    "rgbd_config",
+    "scaled_dot_product_attention",
+    "split_model",
+    "tiny_config",
+]

@@ -1,0 +1,212 @@
+"""The ComPose network (paper §3) as an NNX module.
+
+points (B, N, 3) metres, camera frame -> mean-centred -> PointNet++ MSG (128-d per point)
+[RGB-D: concat per-point image features, Linear to D] -> + PE(xyz) -> 2 SA blocks = F_P
+-> keypoint-based progressive completion (completion.py) -> geometric relation encoding
+(relation.py) -> NOCS MLP -> O_kpt -> differentiable Umeyama(O_kpt -> P_kpt) -> R, t, s, size.
+Every position output is moved back by the centroid; rotation, scale, size and O_kpt are not.
+
+Size (``size_from``): "completion" (default) maps P_com into the canonical frame with the fitted pose,
+x = R^T (p - t) / s, and returns s * (max - min) per axis (architecture.md §8 option b: the dense
+completion covers the whole object, the 64 NOCS keypoints may not reach its extremes); "nocs" uses
+s * (max - min) of O_kpt.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from compose_jax.models.completion import KeypointCompletion
+from compose_jax.models.config import ComPoseConfig
+from compose_jax.models.image_encoder import build_image_encoder, gather_pixel_features
+from compose_jax.models.layers import MLP, PositionEmbedding, SelfAttentionBlock
+from compose_jax.models.pointnet2 import PointNet2MSG
+from compose_jax.models.relation import GeometricRelationEncoder
+from compose_jax.ops import umeyama
+
+
+class ComPoseOutput(NamedTuple):
+    """Network outputs, positions in the camera frame (metres). M = N_kpt keypoints."""
+
+    c_miss: jax.Array  # (B, N_miss, 3) coarse missing-region points; (B, 0, 3) for static_query
+    c_vis: jax.Array  # (B, N_vis, 3) FPS points of the input
+    candidates: jax.Array  # (B, N_cand, 3) = concat(c_miss, c_vis)
+    scores: jax.Array  # (B, N_cand) candidate scores in (0, 1); (B, 0) without selection
+    selected: jax.Array  # (B, M) int32 candidate index of each coarse keypoint
+    c_kpt: jax.Array  # (B, M, 3) coarse keypoints (the centroid for static_query)
+    p_kpt: jax.Array  # (B, M, 3) refined keypoints
+    p_com: jax.Array  # (B, M * S, 3) dense completion (= p_kpt when dense completion is off)
+    o_kpt: jax.Array  # (B, M, 3) predicted NOCS of the keypoints
+    rotation: jax.Array  # (B, 3, 3)
+    translation: jax.Array  # (B, 3)
+    scale: jax.Array  # (B,) NOCS -> camera scale (= ||size||)
+    size: jax.Array  # (B, 3) metric extents
+    centroid: jax.Array  # (B, 3) mean of the input points
+
+
+class NocsHead(nnx.Module):
+    """MLP(D -> H -> H -> categories x 3 [x bins]) with the category's slice picked by index."""
+
+    def __init__(self, config: ComPoseConfig, *, rngs: nnx.Rngs):
+        self.bins = config.nocs_bins if config.nocs_head == "bins" else 1
+        self.num_categories = config.num_categories
+        h = config.nocs_hidden
+        out = config.num_categories * 3 * self.bins
+        scale = config.head_init_scale if self.bins == 1 else 1.0
+        self.mlp = MLP(config.feature_dim, (h, h, out), final_init_scale=scale, rngs=rngs)
+
+    def __call__(self, features: jax.Array, category: jax.Array) -> jax.Array:
+        """features (B, M, D), category (B,) int32 -> NOCS (B, M, 3) float32."""
+        b, m, _ = features.shape
+        y = self.mlp(features).reshape(b, m, self.num_categories, 3, self.bins)
+        y = jnp.take_along_axis(y, category[:, None, None, None, None], axis=2)[:, :, 0]
+        if self.bins == 1:
+            return y[..., 0]
+        # AG-Pose soft-argmax: bin centres uniform in [-0.5 + 1/(2n), 0.5 - 1/(2n)] (§5)
+        centres = (jnp.arange(self.bins, dtype=y.dtype) + 0.5) / self.bins - 0.5
+        return jnp.sum(jax.nn.softmax(y, axis=-1) * centres, axis=-1)
+
+
+class ComPose(nnx.Module):
+    """ComPose: ``model(points, category, *, rgb=None, choose=None) -> ComPoseOutput``."""
+
+    def __init__(self, config: ComPoseConfig, *, rngs: nnx.Rngs):
+        self.config = config
+        d = config.feature_dim
+        self.backbone = PointNet2MSG(
+            centers=config.sa_centers,
+            radii=config.sa_radii,
+            nsamples=config.sa_nsamples,
+            sa_mlps=config.sa_mlps,
+            fp_mlps=config.fp_mlps,
+            bn_momentum=config.bn_momentum,
+            skip_small_norm=config.fps_skip_small_norm,
+            rngs=rngs,
+        )
+        c_in = self.backbone.out_channels
+        if config.use_rgb:
+            self.image_encoder = build_image_encoder(config, rngs=rngs)
+            c_in += config.image_feature_dim
+        # Depth-only with D = 128 uses F_init = F_pn directly (architecture.md §2).
+        self.project = nnx.Linear(c_in, d, rngs=rngs) if c_in != d or config.use_rgb else None
+        self.point_pe = PositionEmbedding(
+            d, hidden=config.pe_hidden, xyz_scale=config.xyz_scale, rngs=rngs
+        )
+        self.encoder = nnx.List(
+            [
+                SelfAttentionBlock(
+                    d,
+                    num_heads=config.num_heads,
+                    ffn_dim=config.ffn_dim,
+                    implementation=config.attention_impl,
+                    rngs=rngs,
+                )
+                for _ in range(config.num_encoder_layers)
+            ]
+        )
+        self.completion = KeypointCompletion(config, rngs=rngs)
+        self.relation = (
+            GeometricRelationEncoder(config, rngs=rngs) if config.relation_encoding else None
+        )
+        self.nocs = NocsHead(config, rngs=rngs)
+
+    def __call__(self, points, category, *, rgb=None, choose=None, image_features=None):
+        """Runs the network.
+
+        Args:
+          points: (B, N, 3) float32 partial cloud, camera frame, metres.
+          category: (B,) int32 category ids in [0, num_categories).
+          rgb: (B, S, S, 3) float32 crop (RGB-D only).
+          choose: (B, N) int32 flat pixel index of each point in the crop (RGB-D only).
+          image_features: (B, N, C_img) float32 per-point image features from any encoder; used
+            instead of ``rgb``/``choose`` when given (RGB-D only).
+
+        Returns:
+          ComPoseOutput.
+        """
+        cfg = self.config
+        _check_inputs(cfg, points, category, rgb, choose, image_features)
+        centroid = jnp.mean(points, axis=1)
+        pc = points - centroid[:, None, :]
+        feats = self.backbone(pc)
+        if cfg.use_rgb:
+            if image_features is None:
+                fmap = self.image_encoder(rgb)
+                image_features = gather_pixel_features(fmap, choose, image_size=cfg.image_size)
+            feats = jnp.concatenate([feats, image_features], axis=-1)
+        if self.project is not None:
+            feats = self.project(feats)
+        feats = feats + self.point_pe(pc)
+        for block in self.encoder:
+            feats = block(feats)
+        f_global = jnp.max(feats, axis=1)
+        comp = self.completion(pc, feats, f_global)
+        f_geo = comp.f_kpt
+        if self.relation is not None:
+            f_geo = self.relation(comp.p_kpt, comp.f_kpt, pc, feats)
+        o_kpt = self.nocs(f_geo, category)
+        sim = umeyama(o_kpt, comp.p_kpt, with_scale=True)
+        size = _size(cfg.size_from, sim, comp.p_com, o_kpt)
+        c = centroid[:, None, :]
+        return ComPoseOutput(
+            c_miss=comp.c_miss + c,
+            c_vis=comp.c_vis + c,
+            candidates=comp.candidates + c,
+            scores=comp.scores,
+            selected=comp.selected,
+            c_kpt=comp.c_kpt + c,
+            p_kpt=comp.p_kpt + c,
+            p_com=comp.p_com + c,
+            o_kpt=o_kpt,
+            rotation=sim.rotation,
+            translation=sim.translation + centroid,
+            scale=sim.scale,
+            size=size,
+            centroid=centroid,
+        )
+
+
+def _size(size_from, sim, p_com, o_kpt):
+    """Metric (B, 3) extents from the canonical-frame completion or from O_kpt."""
+    if size_from == "nocs":
+        return sim.scale[:, None] * (jnp.max(o_kpt, axis=1) - jnp.min(o_kpt, axis=1))
+    # s * extents(R^T (p - t) / s) = extents(R^T (p - t)): no division by a possibly-zero scale
+    rel = p_com - sim.translation[:, None, :]
+    canon = jnp.einsum("bij,bni->bnj", sim.rotation, rel, precision="highest")
+    return jnp.max(canon, axis=1) - jnp.min(canon, axis=1)
+
+
+def _check_inputs(cfg, points, category, rgb, choose, image_features):
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must be (B, N, 3), got {points.shape}")
+    if points.shape[1] != cfg.num_points:
+        raise ValueError(f"points has N={points.shape[1]}, config.num_points={cfg.num_points}")
+    if category.shape != points.shape[:1]:
+        raise ValueError(f"category must be (B,) = {points.shape[:1]}, got {category.shape}")
+    if not cfg.use_rgb:
+        if rgb is not None or image_features is not None:
+            raise ValueError("rgb/image_features given to a depth-only model (use_rgb=False)")
+        return
+    if image_features is not None:
+        if image_features.shape[:2] != points.shape[:2]:
+            raise ValueError(
+                f"image_features must be (B, N, C) with (B, N) = {points.shape[:2]}, got "
+                f"{image_features.shape}"
+            )
+        if image_features.shape[-1] != cfg.image_feature_dim:
+            raise ValueError(
+                f"image_features has C={image_features.shape[-1]}, config.image_feature_dim="
+                f"{cfg.image_feature_dim}"
+            )
+        return
+    if rgb is None or choose is None:
+        raise ValueError("an RGB-D model needs rgb and choose (or image_features)")
+    s = cfg.image_size
+    if rgb.shape != (points.shape[0], s, s, 3):
+        raise ValueError(f"rgb must be (B, {s}, {s}, 3), got {rgb.shape}")
+    if choose.shape != points.shape[:2]:
+        raise ValueError(f"choose must be (B, N) = {points.shape[:2]}, got {choose.shape}")

@@ -1,0 +1,106 @@
+"""Pluggable image encoders for the RGB-D setting and the pixel-to-point association.
+
+An image encoder is an ``nnx.Module`` built as ``cls(config, rngs=rngs)`` whose call maps an RGB crop
+(B, S, S, 3) to a feature map (B, h, w, C) with an attribute ``stride`` (= S / h) and
+``out_channels`` (= C). ``gather_pixel_features`` then reads the map at each point's pixel ("choose",
+architecture.md §3). Register a new encoder (e.g. a frozen DINOv2) with ``register_image_encoder``;
+the network only sees per-point features, so callers may also pass ``image_features`` directly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+IMAGE_ENCODERS: dict[str, Callable[..., nnx.Module]] = {}
+
+
+def register_image_encoder(name: str) -> Callable:
+    """Class decorator adding an encoder to ``IMAGE_ENCODERS`` under ``name``."""
+
+    def wrap(cls):
+        IMAGE_ENCODERS[name] = cls
+        return cls
+
+    return wrap
+
+
+def build_image_encoder(config, *, rngs: nnx.Rngs) -> nnx.Module:
+    """The encoder named by ``config.image_encoder``."""
+    if config.image_encoder not in IMAGE_ENCODERS:
+        raise ValueError(
+            f"image_encoder must be one of {sorted(IMAGE_ENCODERS)}, got {config.image_encoder!r}"
+        )
+    return IMAGE_ENCODERS[config.image_encoder](config, rngs=rngs)
+
+
+@register_image_encoder("cnn")
+class SmallCNN(nnx.Module):
+    """A small CNN trained from scratch: per stage conv3x3/2 -> BN -> ReLU -> conv3x3 -> BN ->
+    ReLU, then a 1x1 projection to ``image_feature_dim``. Stride 2**len(cnn_widths)."""
+
+    def __init__(self, config, *, rngs: nnx.Rngs):
+        convs, norms, c_in = [], [], 3
+        for width in config.cnn_widths:
+            for stride in (2, 1):
+                convs.append(
+                    nnx.Conv(c_in, width, (3, 3), strides=stride, use_bias=False, rngs=rngs)
+                )
+                norms.append(nnx.BatchNorm(width, momentum=config.bn_momentum, rngs=rngs))
+                c_in = width
+        self.convs, self.norms = nnx.List(convs), nnx.List(norms)
+        self.head = nnx.Conv(c_in, config.image_feature_dim, (1, 1), rngs=rngs)
+        self.stride = 2 ** len(config.cnn_widths)
+        self.out_channels = config.image_feature_dim
+
+    def __call__(self, rgb: jax.Array) -> jax.Array:
+        """rgb: (B, S, S, 3) float32 normalised crop -> (B, S/stride, S/stride, C) float32."""
+        if rgb.ndim != 4 or rgb.shape[-1] != 3:
+            raise ValueError(f"rgb must be (B, S, S, 3), got {rgb.shape}")
+        x = rgb
+        for conv, norm in zip(self.convs, self.norms):
+            x = jax.nn.relu(norm(conv(x)))
+        return self.head(x)
+
+
+def gather_pixel_features(
+    feature_map: jax.Array, choose: jax.Array, *, image_size: int
+) -> jax.Array:
+    """Bilinearly samples a stride-s feature map at each point's pixel of the S x S crop.
+
+    Equal to bilinear upsampling of the map to S x S followed by gathering at ``choose``
+    (AG-Pose's association, architecture.md §3), without building the S x S map.
+
+    Args:
+      feature_map: (B, h, w, C) float32, h = w = S / stride.
+      choose: (B, N) int32 flat pixel index row * S + col into the S x S crop.
+      image_size: S.
+
+    Returns:
+      (B, N, C) float32 per-point image features.
+    """
+    if feature_map.ndim != 4 or choose.ndim != 2 or feature_map.shape[0] != choose.shape[0]:
+        raise ValueError(
+            f"feature_map must be (B, h, w, C) and choose (B, N), got {feature_map.shape}, "
+            f"{choose.shape}"
+        )
+    _, h, w, c = feature_map.shape
+    row = (choose // image_size).astype(jnp.float32)
+    col = (choose % image_size).astype(jnp.float32)
+    # pixel centres of the full-resolution crop in feature-map coordinates (align_corners=False)
+    y = jnp.clip((row + 0.5) * (h / image_size) - 0.5, 0.0, h - 1.0)
+    x = jnp.clip((col + 0.5) * (w / image_size) - 0.5, 0.0, w - 1.0)
+    y0, x0 = jnp.floor(y).astype(jnp.int32), jnp.floor(x).astype(jnp.int32)
+    y1, x1 = jnp.minimum(y0 + 1, h - 1), jnp.minimum(x0 + 1, w - 1)
+    wy, wx = (y - y0)[..., None], (x - x0)[..., None]
+    flat = feature_map.reshape(feature_map.shape[0], h * w, c)
+
+    def at(yi, xi):
+        return jnp.take_along_axis(flat, (yi * w + xi)[..., None], axis=1)
+
+    top = at(y0, x0) * (1 - wx) + at(y0, x1) * wx
+    bottom = at(y1, x0) * (1 - wx) + at(y1, x1) * wx
+    return top * (1 - wy) + bottom * wy

@@ -1,0 +1,187 @@
+"""PointNet++ MSG backbone (the AG-Pose / DPDN depth branch, architecture.md §2).
+
+4 set-abstraction levels (FPS centres, two ball-query scales each, shared MLP on
+[relative xyz, features], max-pool over neighbours, scales concatenated) and 4 feature-propagation
+levels (3-NN inverse-distance interpolation, skip concat, shared MLP), giving per-point features.
+Every 1x1 layer is Linear(no bias) -> BatchNorm -> ReLU, the last one of each MLP included.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from compose_jax.ops import ball_query, gather_points, sample_farthest_points, three_nn_interpolate
+
+
+class SharedMLP(nnx.Module):
+    """Per-point Linear(no bias) -> BatchNorm -> ReLU stack (PyTorch ``SharedMLP`` with bn=True)."""
+
+    def __init__(
+        self, in_features: int, widths: Sequence[int], *, bn_momentum: float, rngs: nnx.Rngs
+    ):
+        dims = (in_features, *widths)
+        init = nnx.initializers.kaiming_normal()  # Kaiming-normal conv init as in §2
+        self.linears = nnx.List(
+            [
+                nnx.Linear(a, b, use_bias=False, kernel_init=init, rngs=rngs)
+                for a, b in zip(dims[:-1], dims[1:])
+            ]
+        )
+        self.norms = nnx.List(
+            [nnx.BatchNorm(b, momentum=bn_momentum, epsilon=1e-5, rngs=rngs) for b in widths]
+        )
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x: (..., in_features) float -> (..., widths[-1]); BN statistics over all leading axes."""
+        for linear, norm in zip(self.linears, self.norms):
+            x = jax.nn.relu(norm(linear(x)))
+        return x
+
+
+class SetAbstractionMSG(nnx.Module):
+    """One multi-scale-grouping set-abstraction level."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_centers: int,
+        radii: Sequence[float],
+        nsamples: Sequence[int],
+        widths: Sequence[int],
+        *,
+        bn_momentum: float = 0.9,
+        skip_small_norm: bool = False,
+        rngs: nnx.Rngs,
+    ):
+        if len(radii) != len(nsamples):
+            raise ValueError(f"radii {radii!r} and nsamples {nsamples!r} differ in length")
+        self.num_centers = num_centers
+        self.radii = tuple(float(r) for r in radii)
+        self.nsamples = tuple(int(n) for n in nsamples)
+        self.skip_small_norm = skip_small_norm
+        self.mlps = nnx.List(
+            [
+                SharedMLP(in_channels + 3, widths, bn_momentum=bn_momentum, rngs=rngs)
+                for _ in self.radii
+            ]
+        )
+        self.out_channels = len(self.radii) * widths[-1]
+
+    def __call__(self, xyz: jax.Array, features: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+        """Groups around FPS centres.
+
+        Args:
+          xyz: (B, N, 3) float32 centred point coordinates in metres.
+          features: (B, N, C) float32 or None (the first level uses xyz only).
+
+        Returns:
+          centres (B, M, 3) float32 and their features (B, M, out_channels) float32.
+        """
+        _, centers = sample_farthest_points(
+            xyz, self.num_centers, skip_small_norm=self.skip_small_norm
+        )
+        outs = []
+        for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
+            nb = ball_query(xyz, centers, radius=radius, max_neighbors=nsample)
+            grouped = gather_points(xyz, nb.idx) - centers[:, :, None, :]  # not / radius (§2)
+            if features is not None:
+                grouped = jnp.concatenate([grouped, gather_points(features, nb.idx)], axis=-1)
+            h = mlp(grouped)  # (B, M, K, C)
+            valid = nb.mask[..., None]
+            pooled = jnp.max(jnp.where(valid, h, -jnp.inf), axis=2)
+            # A centre is a cloud point, so it always has a hit; guard anyway against -inf.
+            outs.append(jnp.where(jnp.any(valid, axis=2), pooled, 0.0))
+        return centers, jnp.concatenate(outs, axis=-1)
+
+
+class FeaturePropagation(nnx.Module):
+    """3-NN interpolation from a coarse level to a finer one, skip concat, shared MLP."""
+
+    def __init__(
+        self, in_channels: int, widths: Sequence[int], *, bn_momentum: float, rngs: nnx.Rngs
+    ):
+        self.mlp = SharedMLP(in_channels, widths, bn_momentum=bn_momentum, rngs=rngs)
+
+    def __call__(
+        self,
+        fine_xyz: jax.Array,
+        coarse_xyz: jax.Array,
+        fine_features: jax.Array | None,
+        coarse_features: jax.Array,
+    ) -> jax.Array:
+        """fine_xyz (B, N, 3), coarse_xyz (B, M, 3), fine_features (B, N, C1) or None,
+        coarse_features (B, M, C2) -> (B, N, widths[-1])."""
+        h = three_nn_interpolate(fine_xyz, coarse_xyz, coarse_features)
+        if fine_features is not None:
+            h = jnp.concatenate([h, fine_features], axis=-1)
+        return self.mlp(h)
+
+
+class PointNet2MSG(nnx.Module):
+    """The 4-level MSG PointNet++; output (B, N, fp_mlps[-1][-1]) per-point features."""
+
+    def __init__(
+        self,
+        *,
+        centers: Sequence[int] = (512, 256, 128, 64),
+        radii: Sequence[Sequence[float]] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16)),
+        nsamples: Sequence[int] = (16, 32),
+        sa_mlps: Sequence[Sequence[int]] = (
+            (16, 16, 32),
+            (32, 32, 64),
+            (64, 64, 128),
+            (128, 128, 256),
+        ),
+        fp_mlps: Sequence[Sequence[int]] = ((512, 512), (256, 256), (256, 256), (128, 128)),
+        bn_momentum: float = 0.9,
+        skip_small_norm: bool = False,
+        rngs: nnx.Rngs,
+    ):
+        if not (len(centers) == len(radii) == len(sa_mlps) == len(fp_mlps)):
+            raise ValueError(
+                f"centers/radii/sa_mlps/fp_mlps need equal lengths, got {len(centers)}, "
+                f"{len(radii)}, {len(sa_mlps)}, {len(fp_mlps)}"
+            )
+        sa, channels, c_in = [], [], 0
+        for m, r, widths in zip(centers, radii, sa_mlps):
+            level = SetAbstractionMSG(
+                c_in,
+                m,
+                r,
+                nsamples,
+                widths,
+                bn_momentum=bn_momentum,
+                skip_small_norm=skip_small_norm,
+                rngs=rngs,
+            )
+            sa.append(level)
+            c_in = level.out_channels
+            channels.append(c_in)
+        self.sa = nnx.List(sa)
+        # FP deepest first; the skip at level i is SA level i-1's output (none at the input).
+        skips = [*channels[:-1][::-1], 0]
+        fp, c_in = [], channels[-1]
+        for skip, widths in zip(skips, fp_mlps):
+            fp.append(FeaturePropagation(c_in + skip, widths, bn_momentum=bn_momentum, rngs=rngs))
+            c_in = widths[-1]
+        self.fp = nnx.List(fp)
+        self.out_channels = c_in
+
+    def __call__(self, xyz: jax.Array) -> jax.Array:
+        """xyz: (B, N, 3) float32 centred points in metres -> (B, N, out_channels) float32."""
+        if xyz.ndim != 3 or xyz.shape[-1] != 3:
+            raise ValueError(f"xyz must be (B, N, 3), got {xyz.shape}")
+        level_xyz, level_feat = [xyz], [None]
+        for level in self.sa:
+            c, f = level(level_xyz[-1], level_feat[-1])
+            level_xyz.append(c)
+            level_feat.append(f)
+        h = level_feat[-1]
+        for i, fp in enumerate(self.fp):
+            fine = len(self.sa) - 1 - i
+            h = fp(level_xyz[fine], level_xyz[fine + 1], level_feat[fine], h)
+        return h
