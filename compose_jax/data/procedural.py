@@ -91,14 +91,14 @@ class ProceduralDataset:
             return int(self.num_shapes)
         return 800 if self.split == "train" else 100
 
-    def frame(self, index):
-        """Render frame ``index`` (a ``scenes.Frame``)."""
+    def frame(self, index, *, with_color=None):
+        """Render frame ``index`` (a ``scenes.Frame``); colour defaults to ``with_rgb``."""
         sid = split_id_of(self.split)
         rng = np.random.default_rng([int(self.seed), sid, int(index)])
         return make_scene(rng, split_id=sid, num_shapes=self.pool_size, intrinsics=self.k,
                           image_size=tuple(self.image_size), min_objects=self.min_objects,
                           max_objects=self.max_objects, depth_noise=self.depth_noise,
-                          with_color=self.with_rgb)
+                          with_color=self.with_rgb if with_color is None else with_color)
 
     def load_item(self, index, epoch=0):
         """Samples of every visible instance of frame ``index``; returns (samples, skipped)."""

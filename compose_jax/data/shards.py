@@ -1,0 +1,124 @@
+"""Pre-generated sample shards: writing them in parallel, reading them as a dataset.
+
+Layout: ``<out>/index.json`` (shard sizes, skipped count, the generating dataset's settings) and
+``<out>/shard_<i:05d>/<key>.npy`` per batch-table key (plus ``frame_index``), read back with
+memory maps so random access is cheap. Samples are stored un-augmented; ``ShardDataset`` applies
+augmentation at load time from ``default_rng([seed, 6, index, epoch])``.
+"""
+
+import concurrent.futures
+import dataclasses
+import json
+import multiprocessing
+import os
+
+import numpy as np
+
+from compose_jax.data.augment import augment_sample
+
+_FORMAT = "compose_jax.shards.v1"
+
+
+def _generate(dataset, start, stop, path):
+    samples, frame_of, skipped = [], [], 0
+    for i in range(start, stop):
+        s, k = dataset.load_item(i, 0)
+        samples += s
+        frame_of += [i] * len(s)
+        skipped += k
+    os.makedirs(path, exist_ok=True)
+    if samples:
+        for key in samples[0]:
+            np.save(os.path.join(path, f"{key}.npy"), np.stack([s[key] for s in samples]))
+        np.save(os.path.join(path, "frame_index.npy"), np.asarray(frame_of, np.int64))
+    return len(samples), skipped
+
+
+def write_shards(dataset, out_dir, num_frames, *, frames_per_shard=64, num_workers=1,
+                 progress=None, mp_context="forkserver"):
+    """Generate frames 0..num_frames-1 of ``dataset`` (augmentation off) into shards.
+
+    Args:
+      dataset: a ``ProceduralDataset`` (or any dataclass following the item protocol).
+      out_dir: output folder (created).
+      num_frames: frames to generate.
+      frames_per_shard: frames per shard folder.
+      num_workers: worker processes (0 = in-process).
+      progress: optional callable(n_frames) called as shards finish.
+    Returns:
+      the index dict written to ``index.json``.
+    """
+    if dataclasses.is_dataclass(dataset) and getattr(dataset, "augment", None) is not False:
+        dataset = dataclasses.replace(dataset, augment=False)
+    os.makedirs(out_dir, exist_ok=True)
+    bounds = [(a, min(a + frames_per_shard, num_frames)) for a in range(0, num_frames, frames_per_shard)]
+    paths = [os.path.join(out_dir, f"shard_{i:05d}") for i in range(len(bounds))]
+    results = [None] * len(bounds)
+    if num_workers == 0:
+        for i, (a, b) in enumerate(bounds):
+            results[i] = _generate(dataset, a, b, paths[i])
+            if progress:
+                progress(b - a)
+    else:
+        ctx = multiprocessing.get_context(mp_context)
+        with concurrent.futures.ProcessPoolExecutor(num_workers, mp_context=ctx) as pool:
+            futs = {pool.submit(_generate, dataset, a, b, p): i for i, ((a, b), p) in enumerate(zip(bounds, paths))}
+            for fut in concurrent.futures.as_completed(futs):
+                i = futs[fut]
+                results[i] = fut.result()
+                if progress:
+                    progress(bounds[i][1] - bounds[i][0])
+    settings = dataclasses.asdict(dataset) if dataclasses.is_dataclass(dataset) else {}
+    index = {"format": _FORMAT, "num_frames": int(num_frames),
+             "shard_sizes": [int(r[0]) for r in results], "skipped": int(sum(r[1] for r in results)),
+             "dataset": json.loads(json.dumps(settings, default=str))}
+    with open(os.path.join(out_dir, "index.json"), "w") as f:
+        json.dump(index, f, indent=1)
+    return index
+
+
+class ShardDataset:
+    """Samples stored by ``write_shards``; one item = one sample."""
+
+    def __init__(self, path, *, augment=False, seed=0):
+        self.path, self.augment, self.seed = os.fspath(path), bool(augment), int(seed)
+        index_path = os.path.join(self.path, "index.json")
+        if not os.path.isfile(index_path):
+            raise FileNotFoundError(f"{index_path}: shard index not found (run bin/make_dataset)")
+        with open(index_path) as f:
+            self.index = json.load(f)
+        if self.index.get("format") != _FORMAT:
+            raise ValueError(f"{index_path}: expected format {_FORMAT!r}, got {self.index.get('format')!r}")
+        self.offsets = np.cumsum([0] + self.index["shard_sizes"])
+        self._maps = {}
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_maps"} | {"_maps": {}}
+
+    @property
+    def num_items(self):
+        return int(self.offsets[-1])
+
+    @property
+    def skipped(self):
+        """Instances skipped at generation time."""
+        return int(self.index["skipped"])
+
+    def _arrays(self, shard):
+        if shard not in self._maps:
+            folder = os.path.join(self.path, f"shard_{shard:05d}")
+            names = [n[:-4] for n in sorted(os.listdir(folder)) if n.endswith(".npy")]
+            self._maps[shard] = {n: np.load(os.path.join(folder, n + ".npy"), mmap_mode="r") for n in names}
+        return self._maps[shard]
+
+    def load_item(self, index, epoch=0):
+        """([sample], 0) for stored sample ``index`` (augmented when ``augment``)."""
+        if not 0 <= index < self.num_items:
+            raise ValueError(f"index: expected 0..{self.num_items - 1}, got {index}")
+        shard = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        arrays = self._arrays(shard)
+        row = index - int(self.offsets[shard])
+        sample = {k: np.array(v[row]) for k, v in arrays.items() if k != "frame_index"}
+        if self.augment:
+            sample = augment_sample(sample, np.random.default_rng([self.seed, 6, int(index), int(epoch)]))
+        return [sample], 0
