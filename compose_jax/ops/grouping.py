@@ -123,7 +123,8 @@ def knn_points(
     # lax.top_k beat a stable sort (20x) and k rounds of argmin (4x) at B=24, N=1024, M=64,
     # K=16/32 on the project CPU; it returns the lower index first among ties.
     _, idx = lax.top_k(neg, k)
-    valid = jnp.arange(k)[None, None, :] < jnp.sum(mask, axis=1)[:, None, None]
+    n_valid = jnp.sum(mask, axis=1)[:, None, None]
+    valid = jnp.broadcast_to(jnp.arange(k)[None, None, :] < n_valid, (b, m, k))
     idx = jnp.where(valid, idx, jnp.where(valid[..., :1], idx[..., :1], 0)).astype(jnp.int32)
     dists = jnp.take_along_axis(d2, idx, axis=-1)
     return Neighbors(idx=idx, dists=dists, mask=valid)
