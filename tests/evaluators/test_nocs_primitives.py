@@ -144,3 +144,26 @@ def test_unclipped_exact_copy_can_be_nan():
     none = pose_errors(r[None], r[None], np.array([False]), arccos_clip="none")
     clipped = pose_errors(r[None], r[None], np.array([False]), arccos_clip="general")
     assert np.isnan(none[0, 0, 0]) and clipped[0, 0, 0] == 0.0
+
+
+@pytest.mark.parametrize(
+    "gt_t,pred_t,half,legacy,aabb",
+    [
+        ((0, 0, 0.5), (0.02, 0, 0.5), False, 0.90, 0.58),
+        ((0, 0, 1.0), (0.02, 0, 1.0), False, 0.95, 0.58),
+        ((0, 0, 1.0), (0.05, 0, 1.0), False, 0.89, 0.20),
+        ((0, 0, 0.8), (0, 0, 0.8), True, 0.67, 0.13),
+        ((0, 0, 0.8), (0, 0.03, 0.8), False, 0.91, None),
+        ((0.3, 0.2, 0.8), (0.3, 0.23, 0.8), False, 0.69, None),
+    ],
+)
+def test_matches_the_published_code_table(gt_t, pred_t, half, legacy, aabb):
+    # nocs_eval.md §5.1 lists these IoUs (2 decimals) from running the published code on a
+    # "box with scale 0.15 m" without giving its extents; extents 0.15 * (0.5, 0.6, 0.633)
+    # reproduce all ten values, and the legacy values depend on position as that table says.
+    ext = np.array([[0.075, 0.09, 0.095]])
+    pred_ext = ext / 2 if half else ext
+    args = (rt(pred_t)[None], pred_ext, rt(gt_t)[None], ext, np.array([False]))
+    assert abs(float(iou_matrix(*args, iou_mode="legacy")[0, 0]) - legacy) <= 0.005
+    if aabb is not None:  # 0.125 is printed as 0.13
+        assert abs(float(iou_matrix(*args, iou_mode="aabb")[0, 0]) - aabb) <= 0.005 + 1e-6

@@ -1,0 +1,114 @@
+"""Completion metrics, OccAug drop, tables, JSON, plots and the speed helper."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from eval_cases import BOX, image, rot_y, rt
+
+from compose_jax.evaluators import (
+    CompletionEvaluator,
+    NocsMetrics,
+    comparison_table_markdown,
+    completion_table_markdown,
+    compute_nocs_metrics,
+    nocs_table_markdown,
+    occlusion_table_markdown,
+    relative_drop,
+    squared_chamfer,
+)
+
+
+def test_squared_chamfer_by_hand():
+    # x = {(0,0,0), (1,0,0)}, y = {(0,0,0)}: x->y mean (0 + 1) / 2 = .5; y->x 0 -> 0.5.
+    x = np.array([[0.0, 0, 0], [1, 0, 0]])
+    assert squared_chamfer(x, np.zeros((1, 3))) == 0.5
+    with pytest.raises(ValueError, match="non-empty"):
+        squared_chamfer(np.zeros((0, 3)), x)
+
+
+def test_completion_cd_and_unit_cd():
+    # Completed = M_obs shifted by 1 cm: every nearest distance is at most 1 cm, and exactly
+    # 1 cm for a single point -> CD = 1e-4 + 1e-4 = 2e-4 m^2 = 0.2 (x 1e-3). With
+    # |s| = 0.2 the unit version is 2e-4 / 0.04 = 5e-3 = 5.0 (x 1e-3).
+    ev = CompletionEvaluator(["bottle", "camera"])
+    one = np.array([[[0.0, 0, 1]]])
+    ev.add(one + [0.01, 0, 0], one, np.array([0.2]), np.array([1]))
+    ev.add(one, one, np.array([0.1]), np.array([1]))  # perfect: 0
+    m = ev.compute()
+    np.testing.assert_allclose(m.cd[1], (0.2 + 0.0) / 2)
+    np.testing.assert_allclose(m.cd_unit[1], (5.0 + 0.0) / 2)
+    assert math.isnan(m.cd[0]) and m.count.tolist() == [0, 2]
+    np.testing.assert_allclose(m.mean_cd, m.cd[1])  # mean over classes with samples
+    assert "| D | 2.50 | 0.10 |" in completion_table_markdown({"D": m.table()["mean"]})
+    with pytest.raises(ValueError, match="scale"):
+        ev.add(one, one, np.array([0.0]), np.array([0]))
+
+
+def test_relative_drop_reproduces_paper_table_4():
+    # AG-Pose*: 48.8 -> 37.1 is 24.0 %, 58.8 -> 49.1 is 16.5 %, 68.5 -> 54.3 is 20.7 %,
+    # 80.8 -> 72.6 is 10.1 % (ComPose paper, occlusion table).
+    plain = {"5°2cm": 48.8, "5°5cm": 58.8, "10°2cm": 68.5, "10°5cm": 80.8}
+    occ = {"5°2cm": 37.1, "5°5cm": 49.1, "10°2cm": 54.3, "10°5cm": 72.6}
+    drop = relative_drop(plain, occ)
+    assert [round(v, 1) for v in drop.values()] == [24.0, 16.5, 20.7, 10.1]
+    md = occlusion_table_markdown({"AG-Pose*": (plain, occ)})
+    assert "| Drop ↓ | 24.0% | 16.5% | 20.7% | 10.1% |" in md
+    assert math.isnan(relative_drop({"a": 0.0}, {"a": 0.0})["a"])
+
+
+def _metrics():
+    a = rt((0, 0, 1))
+    imgs = [image([("can", a, BOX, 1)], [("can", rt((0.01, 0, 1), rot_y(40)), BOX, 0.9)]),
+            image([("camera", a, BOX, 1)], [("camera", rt((0.03, 0, 1)), BOX, 0.8)])]  # fmt: skip
+    return compute_nocs_metrics(imgs)
+
+
+def test_tables_and_json_round_trip():
+    m = _metrics()
+    md = nocs_table_markdown(m)
+    assert "IoU: **legacy**" in md and "preset `dpdn`" in md
+    assert "| laptop (no GT) | 0 |" in md and md.count("\n") == 2 + 2 + 6 + 1
+    back = NocsMetrics.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert back.table() == m.table()
+    np.testing.assert_array_equal(back.curves["iou"].ap, m.curves["iou"].ap)
+    cmp = comparison_table_markdown({"ours": m, "AG-Pose*": {"IoU50": 83.2, "IoU75": 75.6}})
+    assert "| AG-Pose* | 83.2 | 75.6 | NaN |" in cmp
+
+
+def test_plots_write_pngs(tmp_path):
+    from compose_jax.evaluators import plot_ap_curves, plot_example_sheet
+
+    m = _metrics()
+    p = plot_ap_curves(m, tmp_path / "curves.png")
+    rng = np.random.default_rng(0)
+    ex = {k: rng.normal(size=(32, 3)) * 0.05 + [0, 0, 1] for k in ("points", "c_kpt", "p_kpt",
+                                                                     "p_com")}  # fmt: skip
+    ex.update(pred_rotation=np.eye(3), pred_translation=np.array([0, 0, 1.0]),
+              pred_size=np.array([0.1, 0.2, 0.1]), gt_rotation=rot_y(20),
+              gt_translation=np.array([0, 0, 1.0]), gt_size=np.array([0.1, 0.2, 0.1]))  # fmt: skip
+    rgb_ex = dict(ex, rgb=np.zeros((48, 64, 3), np.uint8),
+                  intrinsics=np.array([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]]))  # fmt: skip
+    s = plot_example_sheet([ex, rgb_ex], tmp_path / "sheet.png")
+    for path in (p, s):
+        with open(path, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="p_com"):
+        plot_example_sheet([{k: v for k, v in ex.items() if k != "p_com"}], tmp_path / "x.png")
+
+
+def test_measure_speed_reports_every_batch_size():
+    from compose_jax.evaluators import measure_speed, speed_table_markdown
+
+    fn = jax.jit(lambda x: jnp.sum(x**2, axis=(1, 2)))
+    report = measure_speed(fn, {1: (jnp.ones((1, 8, 3)),), 4: (jnp.ones((4, 8, 3)),)}, runs=3,
+                           warmup=1)  # fmt: skip
+    r1, r4 = report["results"]
+    assert (r1.batch_size, r4.batch_size) == (1, 4)
+    np.testing.assert_allclose(r4.ms_per_instance, r4.call_ms / 4)
+    np.testing.assert_allclose(r4.instances_per_s, 1e3 / r4.ms_per_instance)
+    assert r1.compile_ms > 0 and "cpu" in report["device"].lower()
+    assert "| 4 |" in speed_table_markdown(report)
