@@ -42,6 +42,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
         self._source = source
 
     def find_class(self, module, name):
+        if module == "__builtin__":  # protocol <= 2 (and Python 2) name of builtins
+            module = "builtins"
         if (module, name) in _ALLOWED or (
             module in _DTYPE_MODULES and (name.endswith("DType") or name in _NUMPY_SCALARS)
         ):

@@ -1,0 +1,100 @@
+"""Batch iterator: contract, determinism, exact resume, worker processes, shards, sharding."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from compose_jax.data import BATCH_KEYS, BatchIterator, ProceduralDataset
+from compose_jax.data.shards import ShardDataset, write_shards
+from compose_jax.sharding import batch_sharding, make_mesh, replicated, shard_batch
+
+
+def _equal(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def train_ds(small):
+    return ProceduralDataset(split="train", seed=3, **small)
+
+
+def test_batches_follow_the_contract(train_ds):
+    batch = next(BatchIterator(train_ds, 5))
+    assert list(batch) == list(BATCH_KEYS)
+    assert batch["points"].shape == (5, 64, 3) and batch["points"].dtype == np.float32
+    assert batch["category"].dtype == np.int32 and batch["bbox"].dtype == np.int32
+    assert batch["handle_visible"].dtype == np.bool_ and batch["scale"].shape == (5,)
+    assert batch["category"].min() >= 0 and batch["category"].max() <= 5
+
+
+def test_resume_reproduces_batches_exactly(train_ds):
+    it = BatchIterator(train_ds, 4, seed=1)
+    ref = [next(it) for _ in range(5)]
+    it2 = BatchIterator(train_ds, 4, seed=1)
+    for _ in range(2):
+        next(it2)
+    state = json.loads(json.dumps(it2.get_state()))  # serialisable
+    resumed = BatchIterator(train_ds, 4, seed=1)
+    resumed.set_state(state)
+    for want in ref[2:]:
+        _equal(next(resumed), want)
+    assert resumed.get_state() == it.get_state()
+    with pytest.raises(ValueError, match="state"):
+        resumed.set_state({"position": 0})
+
+
+def test_worker_processes_match_in_process(train_ds):
+    ref = BatchIterator(train_ds, 6)
+    want = [next(ref) for _ in range(3)]
+    with BatchIterator(train_ds, 6, num_workers=2, prefetch=2) as it:
+        for w in want:
+            _equal(next(it), w)
+        state = it.get_state()
+        it.set_state({"position": 0, "offset": 0, "seed": 0})
+        _equal(next(it), want[0])
+    assert state == ref.get_state()
+
+
+def test_shards_round_trip_and_epochs(tmp_path, small):
+    ds = ProceduralDataset(split="val", **small)
+    index = write_shards(ds, str(tmp_path), 5, frames_per_shard=2, num_workers=0)
+    direct = [s for i in range(5) for s in ds.load_item(i)[0]]
+    assert sum(index["shard_sizes"]) == len(direct) and len(index["shard_sizes"]) == 3
+    shards = ShardDataset(tmp_path)
+    assert shards.num_items == len(direct)
+    for i in (0, len(direct) - 1):
+        _equal(shards.load_item(i)[0][0], direct[i])
+    # finite data: each epoch is a permutation of all samples; different epochs differ in order
+    n = shards.num_items
+    it = BatchIterator(shards, n, seed=0, num_epochs=2)
+    e0, e1 = next(it), next(it)
+    with pytest.raises(StopIteration):
+        next(it)
+    key = lambda b: sorted(map(tuple, b["points"][:, 0]))  # noqa: E731
+    assert key(e0) == key(e1) and not np.array_equal(e0["points"], e1["points"])
+    aug = ShardDataset(tmp_path, augment=True)
+    assert not np.allclose(aug.load_item(0, 0)[0][0]["points"], aug.load_item(0, 1)[0][0]["points"])
+    with pytest.raises(FileNotFoundError, match="index.json"):
+        ShardDataset(tmp_path / "missing")
+
+
+def test_sharding_over_fake_devices(train_ds):
+    assert jax.device_count() == 4
+    mesh = make_mesh()
+    batch = next(BatchIterator(train_ds, 8))
+    placed = shard_batch(batch, mesh)
+    assert placed["points"].sharding == batch_sharding(mesh)
+    assert len(placed["points"].addressable_shards) == 4
+    assert placed["points"].addressable_shards[1].data.shape == (2, 64, 3)
+    np.testing.assert_array_equal(np.asarray(placed["rotation"]), batch["rotation"])
+    assert make_mesh(2).size == 2
+    assert jax.device_put(np.ones(3), replicated(mesh)).sharding.is_fully_replicated
+    bad = {k: v[:6] for k, v in batch.items()}
+    with pytest.raises(ValueError, match="not divisible by the 4 devices"):
+        shard_batch(bad, mesh)
+    with pytest.raises(ValueError, match="num_devices"):
+        make_mesh(5)

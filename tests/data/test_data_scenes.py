@@ -1,0 +1,110 @@
+"""Procedural scenes and samples: geometry consistency, determinism, splits, contract shapes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from compose_jax.data import BATCH_KEYS, MIN_VALID_PIXELS, ProceduralDataset, extract_points
+from compose_jax.data.sample import backproject, crop_window
+
+
+def test_render_geometry_is_consistent(small_val):
+    ds = dataclasses.replace(small_val, depth_noise=False)
+    frame = ds.frame(2)
+    assert frame.color.shape == (120, 160, 3) and frame.color.dtype == np.uint8
+    for inst in frame.instances:
+        rows, cols = np.nonzero(frame.mask == inst.mask_id)
+        if len(rows) == 0:
+            continue
+        cam = backproject(frame.depth, rows, cols, frame.intrinsics)
+        canon = frame.coord[rows, cols].astype(np.float64)
+        # the NOCS map and the depth describe the same surface point: y = s R x + t
+        np.testing.assert_allclose(inst.scale * canon @ inst.rotation.T + inst.translation, cam, atol=2e-4)
+        assert np.all(np.abs(canon) <= inst.shape.extents / 2 + 1e-4)
+        np.testing.assert_allclose(inst.rotation @ inst.rotation.T, np.eye(3), atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(inst.size), inst.scale, rtol=1e-9)
+        # standing upright: canonical +y points against the camera's image-down direction
+        assert inst.rotation[1, 1] < -0.2
+
+
+def test_frames_deterministic_and_distinct(small_val):
+    a, b = small_val.frame(4), small_val.frame(4)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.color, b.color)
+    np.testing.assert_array_equal(a.mask, b.mask)
+    assert not np.array_equal(a.depth, small_val.frame(5).depth)
+    other = dataclasses.replace(small_val, split="test")
+    assert not np.array_equal(a.depth, other.frame(4).depth)
+    # colour does not change geometry: depth-only rendering draws the same scene
+    np.testing.assert_array_equal(small_val.frame(4, with_color=False).depth, a.depth)
+
+
+def test_test_split_uses_unseen_shapes(small):
+    for split, slots in (("train", set(range(8))), ("test", {9}), ("val", {8})):
+        ds = ProceduralDataset(split=split, **small)
+        ids = {i.shape.instance_id for n in range(6) for i in ds.frame(n).instances}
+        assert {i % 10 for i in ids} <= slots
+
+
+def test_sample_contract_and_geometry(small):
+    ds = ProceduralDataset(split="val", augment=False, depth_noise=False, with_rgb=True, **small)
+    samples, skipped = ds.load_item(1)
+    assert samples and skipped >= 0
+    s = samples[0]
+    want = {"points": ((64, 3), np.float32), "category": ((), np.int32), "rotation": ((3, 3), np.float32),
+            "translation": ((3,), np.float32), "size": ((3,), np.float32), "scale": ((), np.float32),
+            "model_points": ((128, 3), np.float32), "model_obs": ((128, 3), np.float32),
+            "handle_visible": ((), np.bool_), "bbox": ((4,), np.int32), "rgb": ((32, 32, 3), np.float32),
+            "choose": ((64,), np.int32)}
+    assert set(want) == set(s) and set(BATCH_KEYS) <= set(s)
+    for k, (shape, dtype) in want.items():
+        assert np.shape(s[k]) == shape and np.asarray(s[k]).dtype == dtype, k
+    for s in samples:
+        np.testing.assert_allclose(s["model_obs"], s["scale"] * s["model_points"] @ s["rotation"].T + s["translation"], atol=1e-5)
+        # observed points lie on the posed model surface (within model sampling density)
+        d = np.linalg.norm(s["points"][:, None] - s["model_obs"][None], axis=-1).min(1)
+        assert np.median(d) < 0.12 * s["scale"]
+        assert 0 <= s["choose"].min() and s["choose"].max() < 32 * 32
+
+
+def test_extract_points_threshold_bbox_and_choose():
+    rng = np.random.default_rng(0)
+    h, w = 60, 80
+    depth = np.full((h, w), 0.5, np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    color = np.stack([xx * 3, yy * 4, np.zeros_like(xx)], -1).astype(np.uint8)
+    k = np.array([100.0, 100.0, 40.0, 30.0])
+    mask = np.zeros((h, w), bool)
+    mask[10:14, 20:24] = True  # 16 pixels: skipped
+    assert extract_points(depth, mask, k, rng, num_points=8) is None
+    mask[14, 20] = True  # 17 pixels: kept
+    out = extract_points(depth, mask, k, rng, num_points=32, crop_size=40, color=color)
+    np.testing.assert_array_equal(out["bbox"], [10, 20, 15, 24])
+    pts = out["points"]
+    u = pts[:, 0] / pts[:, 2] * 100 + 40
+    v = pts[:, 1] / pts[:, 2] * 100 + 30
+    assert np.all(mask[np.round(v).astype(int), np.round(u).astype(int)])
+    win = crop_window(out["bbox"], (h, w))
+    assert win[2] - win[0] == 40 == win[3] - win[1]
+    # choose indexes the crop pixel of each point (crop side 40 -> 40: identity resize)
+    rgb = out["rgb"].reshape(-1, 3)[out["choose"]] * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406]
+    np.testing.assert_allclose(rgb[:, 0] * 255, np.round(u) * 3, atol=1.0)
+    np.testing.assert_allclose(rgb[:, 1] * 255, np.round(v) * 4, atol=1.0)
+    with pytest.raises(ValueError, match="inst_mask"):
+        extract_points(depth, mask[:10], k, rng, num_points=8)
+
+
+def test_skipped_instances_are_counted(small):
+    ds = ProceduralDataset(split="train", max_objects=4, min_objects=4, **small)
+    for n in range(6):
+        samples, skipped = ds.load_item(n)
+        frame = ds.frame(n)
+        visible = sum(((frame.mask == i.mask_id) & (frame.depth > 0)).sum() > MIN_VALID_PIXELS
+                      for i in frame.instances)
+        assert len(samples) + skipped == len(frame.instances)
+        assert len(samples) <= visible
+    # nearly full OccAug leaves <= 16 pixels for every instance: all skipped, none crash
+    occluded = dataclasses.replace(ds, occlusion=0.995)
+    samples, skipped = occluded.load_item(0)
+    assert samples == [] and skipped == len(ds.frame(0).instances)
