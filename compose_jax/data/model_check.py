@@ -61,4 +61,7 @@ def mug_shift_x(canonical_points, model, *, tol=0.05, min_overlap=0.8, min_gain=
     after = float(scores[best])
     if after < min_overlap or after - before < min_gain:
         return 0.0, before, before
-    return float(shifts[best]), before, after
+    # refine: the inlier count is flat near the optimum; minimise the mean distance instead
+    fine = shifts[best] + np.arange(-4 * step, 4 * step + step / 8, step / 4)
+    cost = [np.mean(tree.query(canonical_points - [dx, 0, 0], k=1)[0]) for dx in fine]
+    return float(fine[int(np.argmin(cost))]), before, after

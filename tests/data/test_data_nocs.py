@@ -1,0 +1,155 @@
+"""CAMERA25 writer and NOCS reader check each other; bad files give clear errors."""
+
+import os
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from compose_jax.data import nocs_io
+from compose_jax.data.nocs import NocsDataset, observed_nocs
+from compose_jax.data.safe_pickle import UnsafePickleError
+
+
+def _reader(root, **kw):
+    args = dict(num_points=64, num_model_points=128, crop_size=32, image_size=(120, 160), split="val")
+    args.update(kw)
+    return NocsDataset(str(root), "camera", **args)
+
+
+def test_layout_and_file_encodings(camera_root, small_val):
+    assert (camera_root / "camera" / "val_list.txt").read_text().split()[1] == "val/00000/0001"
+    prefix = camera_root / "camera" / "val" / "00001" / "0000"  # frame 4
+    frame = small_val.frame(4)
+    composed = camera_root / "camera_full_depths" / "val" / "00001" / "0000_composed.png"
+    d3 = nocs_io.read_depth(str(prefix) + "_depth.png")
+    np.testing.assert_array_equal(d3, nocs_io.read_depth(composed))  # both encodings agree
+    np.testing.assert_allclose(d3, frame.depth, atol=1e-6)
+    np.testing.assert_array_equal(nocs_io.read_color(str(prefix) + "_color.png"), frame.color)
+    mask = nocs_io.read_mask(str(prefix) + "_mask.png")
+    np.testing.assert_array_equal(mask, np.where(frame.mask > 0, frame.mask, 255))
+    coord = nocs_io.read_coord(str(prefix) + "_coord.png")
+    obj = frame.mask > 0
+    np.testing.assert_allclose(coord[obj], frame.coord[obj], atol=0.5 / 255 + 1e-6)
+    meta = nocs_io.read_meta(str(prefix) + "_meta.txt")
+    assert sorted(meta) == [i.mask_id for i in frame.instances]
+    assert all(meta[i.mask_id][0] == i.category + 1 for i in frame.instances)
+
+
+def test_reader_matches_generator(camera_root, small_val):
+    reader = _reader(camera_root, with_rgb=True, augment=False)
+    assert reader.num_items == 6
+    np.testing.assert_allclose(reader.k, small_val.k)
+    for n in range(6):
+        gen, _ = small_val.load_item(n)
+        got, _ = reader.load_item(n)
+        assert len(got) == len(gen)
+        frame = small_val.frame(n)
+        for g, r in zip(gen, got):
+            for key in ("category", "bbox", "handle_visible"):
+                np.testing.assert_array_equal(r[key], g[key])
+            for key in ("rotation", "translation", "size", "scale", "model_points", "model_obs"):
+                np.testing.assert_allclose(r[key], g[key], atol=1e-5, err_msg=key)
+            # reader points are back-projected pixels of the generator's instance
+            inst = [i for i in frame.instances if i.category == int(g["category"])]
+            canon = (r["points"] - r["translation"]) @ r["rotation"] / r["scale"]
+            ref = np.concatenate([observed_nocs(frame.depth, frame.mask == i.mask_id, frame.intrinsics,
+                                                i.rotation, i.translation, i.scale) for i in inst])
+            d = np.linalg.norm(canon[:, None] - ref[None], axis=-1).min(1)
+            assert d.max() < 1e-4
+            assert r["rgb"].shape == (32, 32, 3)
+
+
+def test_detections_and_occlusion(camera_root):
+    reader = _reader(camera_root)
+    dets, result = reader.detection_samples(0)
+    assert result["image_path"] == "data/camera/val/00000/0000"
+    assert len(dets) == len(result["pred_class_ids"])
+    kept = [d for d in dets if d is not None]
+    assert kept and all(d["points"].shape == (64, 3) for d in kept)
+    np.testing.assert_array_equal([d["category"] + 1 for d in dets if d is not None],
+                                  [c for c, d in zip(result["pred_class_ids"], dets) if d is not None])
+    occ = _reader(camera_root, occlusion=0.25)
+    full, cut = reader.load_item(0)[0], occ.load_item(0)[0]
+    assert len(full) == len(cut)
+    for f, c in zip(full, cut):  # OccAug cuts the box from one side, never grows it
+        fy1, fx1, fy2, fx2 = f["bbox"]
+        cy1, cx1, cy2, cx2 = c["bbox"]
+        assert fy1 <= cy1 and fx1 <= cx1 and cy2 <= fy2 and cx2 <= fx2
+        assert (cy2 - cy1) * (cx2 - cx1) < (fy2 - fy1) * (fx2 - fx1)
+
+
+def test_mug_shift_detected_and_corrected(tmp_path, camera_root):
+    root = tmp_path / "shifted"
+    shutil.copytree(camera_root, root)
+    model_path = root / "obj_models" / "camera_val.pkl"
+    models = pickle.loads(model_path.read_bytes())
+    mugs = [k for k in models if k.startswith("proc_5_")]
+    assert mugs, "fixture frames contain no mug"
+    for k in mugs:
+        models[k] = models[k] + np.array([0.12, 0.0, 0.0])  # SPD-style re-centring
+    model_path.write_bytes(pickle.dumps(models))
+    clean = [s for n in range(6) for s in _reader(camera_root, mug_shift="ignore").load_item(n)[0]]
+    fixed_reader = _reader(root, mug_shift="detect")
+    fixed = [s for n in range(6) for s in fixed_reader.load_item(n)[0]]
+    assert fixed_reader.mug_shifts_applied == len(mugs)
+    shifted = [s for n in range(6) for s in _reader(root, mug_shift="ignore").load_item(n)[0]]
+    ratios = []
+    for c, f, w in zip(clean, fixed, shifted):
+        err = np.abs(f["model_obs"] - c["model_obs"]).max()
+        if int(c["category"]) == 5:  # corrected to a small fraction of the injected offset
+            ratios.append(err / np.abs(w["model_obs"] - c["model_obs"]).max())
+        else:
+            assert err == 0
+    assert max(ratios) < 0.4 and np.mean(ratios) < 0.25
+    with pytest.raises(ValueError, match="mug model .* shifted"):
+        for n in range(6):
+            _reader(root, mug_shift="error").load_item(n)
+    assert _reader(camera_root, mug_shift="detect").load_item(0)[0]  # clean data: no change
+    clean_reader = _reader(camera_root)
+    for n in range(6):
+        clean_reader.load_item(n)
+    assert clean_reader.mug_shifts_applied == 0
+
+
+def test_bad_files_give_clear_errors(tmp_path, camera_root):
+    root = tmp_path / "broken"
+    shutil.copytree(camera_root, root)
+    base = root / "camera" / "val" / "00000"
+    labels = pickle.loads((base / "0000_label.pkl").read_bytes())
+    del labels["rotations"]
+    (base / "0000_label.pkl").write_bytes(pickle.dumps(labels))
+    labels = pickle.loads((base / "0001_label.pkl").read_bytes())
+    labels["translations"] = labels["translations"][:, :2]
+    (base / "0001_label.pkl").write_bytes(pickle.dumps(labels))
+    (base / "0002_color.png").write_bytes(b"not a png")
+    os.remove(root / "camera_full_depths" / "val" / "00000" / "0003_composed.png")
+    os.remove(base / "0003_depth.png")
+    reader = _reader(root, with_rgb=True)
+    with pytest.raises(KeyError, match=r"0000_label.pkl.*rotations"):
+        reader.load_item(0)
+    with pytest.raises(ValueError, match=r"0001_label.pkl: translations: expected shape"):
+        reader.load_item(1)
+    with pytest.raises(ValueError, match=r"0002_color.png: unreadable colour image"):
+        reader.load_item(2)
+    with pytest.raises(FileNotFoundError, match=r"0003_depth.png: depth image not found"):
+        reader.load_item(3)
+    with pytest.raises(ValueError, match=r"expected a depth image of size \(100, 160\)"):
+        _reader(camera_root, image_size=(100, 160)).load_item(0)
+    # training skips and counts broken frames instead of crashing
+    skipping = _reader(root, with_rgb=True, on_error="skip")
+    results = [skipping.load_item(n) for n in range(6)]
+    assert [r[1] for r in results[:4]] == [1, 1, 1, 1] and all(r[0] for r in results[4:])
+    evil = root / "camera" / "val" / "00001" / "0000_label.pkl"
+    evil.write_bytes(pickle.dumps({"x": _Evil()}))
+    with pytest.raises(UnsafePickleError):
+        skipping.load_item(4)
+    with pytest.raises(FileNotFoundError, match="camera_val.pkl"):
+        os.remove(root / "obj_models" / "camera_val.pkl")
+        _reader(root)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.getcwd, ())
