@@ -55,5 +55,6 @@ def shard_batch(batch, mesh):
     sharding = batch_sharding(mesh)
     if jax.process_count() == 1:
         return {k: jax.device_put(np.asarray(v), sharding) for k, v in batch.items()}
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
-            for k, v in batch.items()}
+    return {
+        k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()
+    }

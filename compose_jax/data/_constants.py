@@ -23,7 +23,16 @@ NOCS_IMAGE_SIZE = (480, 640)
 """(H, W) of CAMERA25 / REAL275 frames."""
 
 HOUSECAT_CATEGORIES = (
-    "box", "bottle", "can", "cup", "remote", "teapot", "cutlery", "glass", "shoe", "tube",
+    "box",
+    "bottle",
+    "can",
+    "cup",
+    "remote",
+    "teapot",
+    "cutlery",
+    "glass",
+    "shoe",
+    "tube",
 )
 HOUSECAT_SYMMETRIC_IDS = (1, 2, 7)
 HOUSECAT_IMAGE_SIZE = (852, 1096)
@@ -59,8 +68,16 @@ SCALE_RANGE = np.array(
 )
 
 BATCH_KEYS = (
-    "points", "category", "rotation", "translation", "size", "scale", "model_points",
-    "model_obs", "handle_visible", "bbox",
+    "points",
+    "category",
+    "rotation",
+    "translation",
+    "size",
+    "scale",
+    "model_points",
+    "model_obs",
+    "handle_visible",
+    "bbox",
 )
 RGB_KEYS = ("rgb", "choose")
 
@@ -75,7 +92,9 @@ def resolve_intrinsics(intrinsics, image_size):
     if isinstance(intrinsics, str):
         table = {"camera25": CAMERA25_INTRINSICS, "real275": REAL275_INTRINSICS}
         if intrinsics.lower() not in table:
-            raise ValueError(f"intrinsics: expected 'camera25', 'real275' or 4 numbers, got {intrinsics!r}")
+            raise ValueError(
+                f"intrinsics: expected 'camera25', 'real275' or 4 numbers, got {intrinsics!r}"
+            )
         fx, fy, cx, cy = table[intrinsics.lower()]
         h, w = image_size
         sx, sy = w / NOCS_IMAGE_SIZE[1], h / NOCS_IMAGE_SIZE[0]

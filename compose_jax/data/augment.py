@@ -23,8 +23,17 @@ def euler_rotation(angles):
     return rx @ ry @ rz
 
 
-def augment_sample(sample, rng, *, max_angle_deg=20.0, max_shift=0.02, scale_range=(0.8, 1.2),
-                   noise_std=0.001, noise_clip=0.005, color_jitter=True):
+def augment_sample(
+    sample,
+    rng,
+    *,
+    max_angle_deg=20.0,
+    max_shift=0.02,
+    scale_range=(0.8, 1.2),
+    noise_std=0.001,
+    noise_clip=0.005,
+    color_jitter=True,
+):
     """Return an augmented copy of one sample dict (keys as in the batch table, no batch axis).
 
     Args:
@@ -65,7 +74,9 @@ def jitter_colour(rgb, rng, *, brightness=0.2, contrast=0.2, saturation=0.2, hue
     # hue: rotate the chroma plane of YIQ by up to ±hue turns
     yiq = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
     theta = 2 * np.pi * rng.uniform(-hue, hue)
-    rot = np.array([[1, 0, 0], [0, np.cos(theta), -np.sin(theta)], [0, np.sin(theta), np.cos(theta)]])
+    rot = np.array(
+        [[1, 0, 0], [0, np.cos(theta), -np.sin(theta)], [0, np.sin(theta), np.cos(theta)]]
+    )
     m = (np.linalg.inv(yiq) @ rot @ yiq).astype(np.float32)
     img = np.clip(img @ m.T, 0.0, 1.0)
     return ((img - IMAGENET_MEAN) / IMAGENET_STD).astype(np.float32)

@@ -50,7 +50,9 @@ def mesh_model_points(path, num_points):
     mesh = trimesh.load(path, force="mesh", process=False)
     size = 2.0 * np.max(np.abs(mesh.vertices), axis=0)
     pts, _ = trimesh.sample.sample_surface(mesh, 3 * num_points, seed=0)
-    return (farthest_point_sampling(np.asarray(pts), num_points) / np.linalg.norm(size)).astype(np.float32)
+    return (farthest_point_sampling(np.asarray(pts), num_points) / np.linalg.norm(size)).astype(
+        np.float32
+    )
 
 
 @dataclasses.dataclass
@@ -72,10 +74,11 @@ class HouseCat6DDataset:
     def __post_init__(self):
         if self.split not in _PATTERNS:
             raise ValueError(f"split: expected one of {tuple(_PATTERNS)}, got {self.split!r}")
-        scenes = sorted(d for d in glob.glob(os.path.join(self.root, _PATTERNS[self.split]))
-                        if os.path.isdir(d))
+        scenes = sorted(
+            d for d in glob.glob(os.path.join(self.root, _PATTERNS[self.split])) if os.path.isdir(d)
+        )
         if self.split == "train":
-            scenes = [d for d in scenes if os.path.basename(d)[len("scene"):].isdigit()]
+            scenes = [d for d in scenes if os.path.basename(d)[len("scene") :].isdigit()]
         if not scenes:
             raise FileNotFoundError(f"{self.root}: no {_PATTERNS[self.split]} scene folders")
         self.frames = []
@@ -95,17 +98,31 @@ class HouseCat6DDataset:
         labels = safe_load(label_path)
         require_keys(labels, LABEL_KEYS, label_path)
         n = len(labels["class_ids"])
-        for key, shape in (("rotations", (n, 3, 3)), ("translations", (n, 3)), ("gt_scales", (n, 3))):
+        for key, shape in (
+            ("rotations", (n, 3, 3)),
+            ("translations", (n, 3)),
+            ("gt_scales", (n, 3)),
+        ):
             if np.shape(labels[key]) != shape:
-                raise ValueError(f"{label_path}: {key}: expected shape {shape}, got {np.shape(labels[key])}")
+                raise ValueError(
+                    f"{label_path}: {key}: expected shape {shape}, got {np.shape(labels[key])}"
+                )
         meta = nocs_io.read_meta(os.path.join(scene, "meta.txt"))
         return {
-            "scene": scene, "labels": labels, "meta": meta, "label_path": label_path,
+            "scene": scene,
+            "labels": labels,
+            "meta": meta,
+            "label_path": label_path,
             "k": read_intrinsics(os.path.join(scene, "intrinsics.txt")),
-            "depth": nocs_io.read_depth(os.path.join(scene, "depth", f"{name}.png"), self.image_size),
-            "mask": nocs_io.read_mask(os.path.join(scene, "instance", f"{name}.png"), self.image_size),
+            "depth": nocs_io.read_depth(
+                os.path.join(scene, "depth", f"{name}.png"), self.image_size
+            ),
+            "mask": nocs_io.read_mask(
+                os.path.join(scene, "instance", f"{name}.png"), self.image_size
+            ),
             "color": nocs_io.read_color(os.path.join(scene, "rgb", f"{name}.png"), self.image_size)
-            if self.with_rgb else None,
+            if self.with_rgb
+            else None,
         }
 
     def _model_path(self, meta, inst_id, cls, label_path):
@@ -133,15 +150,29 @@ class HouseCat6DDataset:
             mask = fr["mask"] == int(inst_id)
             if self.occlusion > 0:
                 mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(fr["depth"], mask, fr["k"], rng, num_points=self.num_points,
-                                 crop_size=self.crop_size, color=fr["color"])
+            ext = extract_points(
+                fr["depth"],
+                mask,
+                fr["k"],
+                rng,
+                num_points=self.num_points,
+                crop_size=self.crop_size,
+                color=fr["color"],
+            )
             if ext is None:
                 skipped += 1
                 continue
-            model = mesh_model_points(self._model_path(fr["meta"], inst_id, cls, fr["label_path"]),
-                                      self.num_model_points)
-            s = make_sample(ext, category=cls, rotation=labels["rotations"][j],
-                            translation=labels["translations"][j], size=labels["gt_scales"][j],
-                            model_points=model, handle_visible=True)
+            model = mesh_model_points(
+                self._model_path(fr["meta"], inst_id, cls, fr["label_path"]), self.num_model_points
+            )
+            s = make_sample(
+                ext,
+                category=cls,
+                rotation=labels["rotations"][j],
+                translation=labels["translations"][j],
+                size=labels["gt_scales"][j],
+                model_points=model,
+                handle_visible=True,
+            )
             samples.append(augment_sample(s, rng) if augment else s)
         return samples, skipped

@@ -14,12 +14,16 @@ def check_model_points(points, source, model):
     """Validate an object-model array: (P, 3) finite with bbox diagonal ≈ 1 (NOCS units)."""
     arr = np.asarray(points, np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) < 4:
-        raise ValueError(f"{source}: model {model!r}: expected (P, 3) points, got shape {arr.shape}")
+        raise ValueError(
+            f"{source}: model {model!r}: expected (P, 3) points, got shape {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{source}: model {model!r}: non-finite points")
     diag = float(np.linalg.norm(arr.max(0) - arr.min(0)))
     if not 0.8 < diag < 1.2:
-        raise ValueError(f"{source}: model {model!r}: expected a unit bbox diagonal (NOCS), got {diag:.3f}")
+        raise ValueError(
+            f"{source}: model {model!r}: expected a unit bbox diagonal (NOCS), got {diag:.3f}"
+        )
     return arr
 
 
@@ -38,8 +42,9 @@ def overlap(canonical_points, model, *, tol=0.05):
     return float(np.mean(d < _tolerance(model, tol)))
 
 
-def mug_shift_x(canonical_points, model, *, tol=0.05, min_overlap=0.8, min_gain=0.2, search=0.25,
-                step=0.005):
+def mug_shift_x(
+    canonical_points, model, *, tol=0.05, min_overlap=0.8, min_gain=0.2, search=0.25, step=0.005
+):
     """The x shift to add to a mug model so observed points overlap it (0.0 when fine).
 
     A shift is only returned when the overlap is below ``min_overlap`` and the best shift

@@ -51,7 +51,9 @@ def _load_models(root, source, split, num_points):
     path = os.path.join(root, "obj_models", f"{source}_{split}.pkl")
     models = safe_load(path)
     if not isinstance(models, dict):
-        raise ValueError(f"{path}: expected a dict model_id -> (P, 3) points, got {type(models).__name__}")
+        raise ValueError(
+            f"{path}: expected a dict model_id -> (P, 3) points, got {type(models).__name__}"
+        )
     out = {}
     for name, pts in models.items():
         arr = check_model_points(pts, path, name)
@@ -95,15 +97,23 @@ class NocsDataset:
     def __post_init__(self):
         if self.source not in ("camera", "real"):
             raise ValueError(f"source: expected 'camera' or 'real', got {self.source!r}")
-        for name, val, ok in (("masks", self.masks, ("gt", "mrcnn")),
-                              ("mug_shift", self.mug_shift, ("detect", "error", "ignore")),
-                              ("on_error", self.on_error, (None, "raise", "skip"))):
+        for name, val, ok in (
+            ("masks", self.masks, ("gt", "mrcnn")),
+            ("mug_shift", self.mug_shift, ("detect", "error", "ignore")),
+            ("on_error", self.on_error, (None, "raise", "skip")),
+        ):
             if val not in ok:
                 raise ValueError(f"{name}: expected one of {ok}, got {val!r}")
-        self.source_dir = _find_dir(self.root, self.source, self.source.upper(), self.source.title())
+        self.source_dir = _find_dir(
+            self.root, self.source, self.source.upper(), self.source.title()
+        )
         self.frames = list_frames(self.source_dir, self.split)
-        self.model_path, self.models = _load_models(self.root, self.source, self.split, self.num_model_points)
-        self.k = resolve_intrinsics("camera25" if self.source == "camera" else "real275", tuple(self.image_size))
+        self.model_path, self.models = _load_models(
+            self.root, self.source, self.split, self.num_model_points
+        )
+        self.k = resolve_intrinsics(
+            "camera25" if self.source == "camera" else "real275", tuple(self.image_size)
+        )
         self._mug_shifts = {}
         self.mug_shifts_applied = 0
 
@@ -131,7 +141,9 @@ class NocsDataset:
         n = len(labels["class_ids"])
         for key, shape in (("rotations", (n, 3, 3)), ("translations", (n, 3)), ("bboxes", (n, 4))):
             if np.shape(labels[key]) != shape:
-                raise ValueError(f"{base}_label.pkl: {key}: expected shape {shape}, got {np.shape(labels[key])}")
+                raise ValueError(
+                    f"{base}_label.pkl: {key}: expected shape {shape}, got {np.shape(labels[key])}"
+                )
         if "scales" not in labels and "sizes" not in labels:
             raise KeyError(f"{base}_label.pkl: expected 'scales' and 'sizes' (or test 'sizes')")
         depth = nocs_io.read_depth(self._depth_path(prefix), self.image_size)
@@ -144,7 +156,11 @@ class NocsDataset:
         if "scales" in labels:
             return float(np.asarray(labels["scales"]).reshape(-1)[j]) * sizes
         if "poses" in labels:  # test labels: unit-norm sizes + sRT
-            return np.linalg.norm(np.asarray(labels["poses"][j])[:3, 0]) * sizes / np.linalg.norm(sizes)
+            return (
+                np.linalg.norm(np.asarray(labels["poses"][j])[:3, 0])
+                * sizes
+                / np.linalg.norm(sizes)
+            )
         raise KeyError(f"{source}: expected 'scales' or 'poses' to recover metric sizes")
 
     def _model(self, name, category, points, rot, trans, scale, source):
@@ -157,11 +173,19 @@ class NocsDataset:
             canon = (points.astype(np.float64) - trans) @ rot / scale
             shift, before, after = mug_shift_x(canon, model)
             if shift and self.mug_shift == "error":
-                raise ValueError(f"{self.model_path}: mug model {name!r} is shifted by {shift:+.3f} "
-                                 f"along x against {source} (overlap {before:.2f}; SPD-style pickle?)")
+                raise ValueError(
+                    f"{self.model_path}: mug model {name!r} is shifted by {shift:+.3f} "
+                    f"along x against {source} (overlap {before:.2f}; SPD-style pickle?)"
+                )
             if shift:
-                LOG.warning("%s: mug %s shifted by %+.3f (overlap %.2f -> %.2f); corrected",
-                            self.model_path, name, shift, before, after)
+                LOG.warning(
+                    "%s: mug %s shifted by %+.3f (overlap %.2f -> %.2f); corrected",
+                    self.model_path,
+                    name,
+                    shift,
+                    before,
+                    after,
+                )
                 self.mug_shifts_applied += 1
             self._mug_shifts[name] = shift
         return model + np.array([self._mug_shifts[name], 0, 0], np.float32)
@@ -185,18 +209,39 @@ class NocsDataset:
             mask = fr["mask"] == int(inst_id)
             if self.occlusion > 0:
                 mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(fr["depth"], mask, self.k, rng, num_points=self.num_points,
-                                 crop_size=self.crop_size, color=fr["color"])
+            ext = extract_points(
+                fr["depth"],
+                mask,
+                self.k,
+                rng,
+                num_points=self.num_points,
+                crop_size=self.crop_size,
+                color=fr["color"],
+            )
             if ext is None:
                 skipped += 1
                 continue
             rot = np.asarray(labels["rotations"][j], np.float64)
             trans = np.asarray(labels["translations"][j], np.float64)
             size = self._metric_size(labels, j, source)
-            model = self._model(labels["model_list"][j], category, ext["points"], rot, trans,
-                                np.linalg.norm(size), source)
-            s = make_sample(ext, category=category, rotation=rot, translation=trans, size=size,
-                            model_points=model, handle_visible=bool(hv[j]) if category == MUG_ID else True)
+            model = self._model(
+                labels["model_list"][j],
+                category,
+                ext["points"],
+                rot,
+                trans,
+                np.linalg.norm(size),
+                source,
+            )
+            s = make_sample(
+                ext,
+                category=category,
+                rotation=rot,
+                translation=trans,
+                size=size,
+                model_points=model,
+                handle_visible=bool(hv[j]) if category == MUG_ID else True,
+            )
             samples.append(augment_sample(s, rng) if augment else s)
         return samples, skipped
 
@@ -211,7 +256,9 @@ class NocsDataset:
         n = len(result["pred_class_ids"])
         want = tuple(self.image_size) + (n,)
         if np.shape(result["pred_masks"]) != want:
-            raise ValueError(f"{path}: pred_masks: expected shape {want}, got {np.shape(result['pred_masks'])}")
+            raise ValueError(
+                f"{path}: pred_masks: expected shape {want}, got {np.shape(result['pred_masks'])}"
+            )
         return result
 
     def detection_samples(self, index, epoch=0):
@@ -224,10 +271,19 @@ class NocsDataset:
             mask = np.asarray(result["pred_masks"][..., j], bool)
             if self.occlusion > 0:
                 mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(fr["depth"], mask, self.k, rng, num_points=self.num_points,
-                                 crop_size=self.crop_size, color=fr["color"])
+            ext = extract_points(
+                fr["depth"],
+                mask,
+                self.k,
+                rng,
+                num_points=self.num_points,
+                crop_size=self.crop_size,
+                color=fr["color"],
+            )
             if ext is not None:
-                ext.update(category=np.int32(int(cls) - 1), score=np.float32(result["pred_scores"][j]))
+                ext.update(
+                    category=np.int32(int(cls) - 1), score=np.float32(result["pred_scores"][j])
+                )
             out.append(ext)
         return out, result
 

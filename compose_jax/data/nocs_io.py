@@ -27,7 +27,9 @@ def _open(path, what):
 
 def _check_hw(arr, path, what, image_size):
     if image_size is not None and tuple(arr.shape[:2]) != tuple(image_size):
-        raise ValueError(f"{path}: expected a {what} image of size {tuple(image_size)}, got {arr.shape}")
+        raise ValueError(
+            f"{path}: expected a {what} image of size {tuple(image_size)}, got {arr.shape}"
+        )
 
 
 def read_color(path, image_size=None):
@@ -85,7 +87,9 @@ def read_meta(path):
             if not tok:
                 continue
             if len(tok) not in (3, 4):
-                raise ValueError(f"{path}:{n}: expected 'inst_id cls_id [synset] model', got {line!r}")
+                raise ValueError(
+                    f"{path}:{n}: expected 'inst_id cls_id [synset] model', got {line!r}"
+                )
             meta[int(tok[0])] = (int(tok[1]), tok[-1])
     return meta
 

@@ -55,35 +55,54 @@ def write_camera_frame(frame, root, split, scene, index):
     insts, labels = _labels(frame, None)
     write_png(prefix + "_color.png", frame.color)
     write_png(prefix + "_depth.png", encode_depth_3ch(frame.depth))
-    composed = os.path.join(root, "camera_full_depths", split, f"{scene:05d}", f"{index:04d}_composed.png")
+    composed = os.path.join(
+        root, "camera_full_depths", split, f"{scene:05d}", f"{index:04d}_composed.png"
+    )
     write_png(composed, np.round(frame.depth * 1000).astype(np.uint16))
     mask = np.where(frame.mask > 0, frame.mask, BACKGROUND_ID).astype(np.uint8)
     write_png(prefix + "_mask.png", np.repeat(mask[..., None], 3, -1))
     write_png(prefix + "_coord.png", encode_coord(frame.coord, frame.mask > 0))
     with open(prefix + "_meta.txt", "w") as f:
         for i in frame.instances:
-            f.write(f"{i.mask_id} {i.category + 1} {SHAPENET_SYNSETS[i.category]} "
-                    f"{model_id(i.category, i.shape.instance_id)}\n")
+            f.write(
+                f"{i.mask_id} {i.category + 1} {SHAPENET_SYNSETS[i.category]} "
+                f"{model_id(i.category, i.shape.instance_id)}\n"
+            )
     with open(prefix + "_label.pkl", "wb") as f:
         pickle.dump(labels, f)
     return insts, labels
 
 
 def _detections(frame, insts, labels, split, scene, index):
-    masks = np.stack([frame.mask == i.mask_id for i in insts], -1) if insts else \
-        np.zeros(frame.mask.shape + (0,), bool)
+    masks = (
+        np.stack([frame.mask == i.mask_id for i in insts], -1)
+        if insts
+        else np.zeros(frame.mask.shape + (0,), bool)
+    )
     return {
         "image_path": f"data/camera/{split}/{scene:05d}/{index:04d}",
-        "gt_class_ids": labels["class_ids"], "gt_bboxes": labels["bboxes"],
-        "gt_RTs": labels["poses"], "gt_scales": labels["sizes"],
+        "gt_class_ids": labels["class_ids"],
+        "gt_bboxes": labels["bboxes"],
+        "gt_RTs": labels["poses"],
+        "gt_scales": labels["sizes"],
         "gt_handle_visibility": labels["handle_visibility"],
-        "pred_class_ids": labels["class_ids"].copy(), "pred_bboxes": labels["bboxes"].copy(),
-        "pred_scores": np.ones(len(insts), np.float32), "pred_masks": masks,
+        "pred_class_ids": labels["class_ids"].copy(),
+        "pred_bboxes": labels["bboxes"].copy(),
+        "pred_scores": np.ones(len(insts), np.float32),
+        "pred_masks": masks,
     }
 
 
-def export_camera25(dataset, root, num_frames, *, split="train", frames_per_scene=10,
-                    with_detections=False, progress=None):
+def export_camera25(
+    dataset,
+    root,
+    num_frames,
+    *,
+    split="train",
+    frames_per_scene=10,
+    with_detections=False,
+    progress=None,
+):
     """Render ``num_frames`` frames of a ``ProceduralDataset`` and write them as CAMERA25.
 
     Args:
@@ -106,10 +125,15 @@ def export_camera25(dataset, root, num_frames, *, split="train", frames_per_scen
         insts, labels = write_camera_frame(frame, root, split, scene, index)
         for i in frame.instances:
             models[model_id(i.category, i.shape.instance_id)] = cached_model_points(
-                i.category, i.shape.instance_id, dataset.num_model_points).astype(np.float64)
+                i.category, i.shape.instance_id, dataset.num_model_points
+            ).astype(np.float64)
         if with_detections:
-            path = os.path.join(root, "segmentation_results", "CAMERA25",
-                                f"results_{split}_{scene:05d}_{index:04d}.pkl")
+            path = os.path.join(
+                root,
+                "segmentation_results",
+                "CAMERA25",
+                f"results_{split}_{scene:05d}_{index:04d}.pkl",
+            )
             os.makedirs(os.path.dirname(path), exist_ok=True)
             with open(path, "wb") as f:
                 pickle.dump(_detections(frame, insts, labels, split, scene, index), f)

@@ -49,8 +49,18 @@ class BatchIterator:
       mp_context: "forkserver" or "spawn".
     """
 
-    def __init__(self, dataset, batch_size, *, seed=0, num_workers=0, prefetch=4, shuffle=True,
-                 num_epochs=None, mp_context="forkserver"):
+    def __init__(
+        self,
+        dataset,
+        batch_size,
+        *,
+        seed=0,
+        num_workers=0,
+        prefetch=4,
+        shuffle=True,
+        num_epochs=None,
+        mp_context="forkserver",
+    ):
         if batch_size <= 0:
             raise ValueError(f"batch_size: expected > 0, got {batch_size}")
         if num_workers < 0:
@@ -70,8 +80,13 @@ class BatchIterator:
     # -- position -----------------------------------------------------------------------------
     def get_state(self):
         """{"position", "offset", "seed", "skipped", "batches"} after the last yielded batch."""
-        return {"position": self._position, "offset": self._offset, "seed": self.seed,
-                "skipped": self._skipped, "batches": self._batches}
+        return {
+            "position": self._position,
+            "offset": self._offset,
+            "seed": self.seed,
+            "skipped": self._skipped,
+            "batches": self._batches,
+        }
 
     def set_state(self, state):
         """Resume at a ``get_state()`` position (drops prefetched items)."""
@@ -104,7 +119,9 @@ class BatchIterator:
         if not self.shuffle:
             return cursor, epoch
         if epoch not in self._perm_cache:
-            self._perm_cache = {epoch: np.random.default_rng([self.seed, 0x5EED, epoch]).permutation(n)}
+            self._perm_cache = {
+                epoch: np.random.default_rng([self.seed, 0x5EED, epoch]).permutation(n)
+            }
         return int(self._perm_cache[epoch][cursor]), epoch
 
     def _exhausted(self, position):

@@ -95,31 +95,53 @@ class ProceduralDataset:
         """Render frame ``index`` (a ``scenes.Frame``); colour defaults to ``with_rgb``."""
         sid = split_id_of(self.split)
         rng = np.random.default_rng([int(self.seed), sid, int(index)])
-        return make_scene(rng, split_id=sid, num_shapes=self.pool_size, intrinsics=self.k,
-                          image_size=tuple(self.image_size), min_objects=self.min_objects,
-                          max_objects=self.max_objects, depth_noise=self.depth_noise,
-                          with_color=self.with_rgb if with_color is None else with_color)
+        return make_scene(
+            rng,
+            split_id=sid,
+            num_shapes=self.pool_size,
+            intrinsics=self.k,
+            image_size=tuple(self.image_size),
+            min_objects=self.min_objects,
+            max_objects=self.max_objects,
+            depth_noise=self.depth_noise,
+            with_color=self.with_rgb if with_color is None else with_color,
+        )
 
     def load_item(self, index, epoch=0):
         """Samples of every visible instance of frame ``index``; returns (samples, skipped)."""
         frame = self.frame(index)
-        rng = np.random.default_rng([int(self.seed), split_id_of(self.split), int(index),
-                                     int(epoch), _SAMPLE_TAG])
+        rng = np.random.default_rng(
+            [int(self.seed), split_id_of(self.split), int(index), int(epoch), _SAMPLE_TAG]
+        )
         augment = (self.split == "train") if self.augment is None else self.augment
         samples, skipped = [], 0
         for inst in frame.instances:
             mask = frame.mask == inst.mask_id
             if self.occlusion > 0:
                 mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(frame.depth, mask, frame.intrinsics, rng,
-                                 num_points=self.num_points, crop_size=self.crop_size,
-                                 color=frame.color if self.with_rgb else None)
+            ext = extract_points(
+                frame.depth,
+                mask,
+                frame.intrinsics,
+                rng,
+                num_points=self.num_points,
+                crop_size=self.crop_size,
+                color=frame.color if self.with_rgb else None,
+            )
             if ext is None:
                 skipped += 1
                 continue
-            model = cached_model_points(inst.category, inst.shape.instance_id, self.num_model_points)
-            sample = make_sample(ext, category=inst.category, rotation=inst.rotation,
-                                 translation=inst.translation, size=inst.size,
-                                 model_points=model, handle_visible=inst.handle_visible)
+            model = cached_model_points(
+                inst.category, inst.shape.instance_id, self.num_model_points
+            )
+            sample = make_sample(
+                ext,
+                category=inst.category,
+                rotation=inst.rotation,
+                translation=inst.translation,
+                size=inst.size,
+                model_points=model,
+                handle_visible=inst.handle_visible,
+            )
             samples.append(augment_sample(sample, rng) if augment else sample)
         return samples, skipped

@@ -42,8 +42,12 @@ def _project_box(obj, k, image_size):
         return (0, 0, image_size[0], image_size[1])
     u = k[0] * cam[:, 0] / cam[:, 2] + k[2]
     v = k[1] * cam[:, 1] / cam[:, 2] + k[3]
-    box = (int(np.floor(v.min())) - 1, int(np.floor(u.min())) - 1,
-           int(np.ceil(v.max())) + 2, int(np.ceil(u.max())) + 2)
+    box = (
+        int(np.floor(v.min())) - 1,
+        int(np.floor(u.min())) - 1,
+        int(np.ceil(v.max())) + 2,
+        int(np.ceil(u.max())) + 2,
+    )
     box = (max(box[0], 0), max(box[1], 0), min(box[2], image_size[0]), min(box[3], image_size[1]))
     return box if box[2] > box[0] and box[3] > box[1] else None
 
@@ -55,8 +59,9 @@ def _shade(albedo, normals, dirs, light, ambient):
     return albedo * (ambient + (1.0 - ambient) * lam)
 
 
-def render_scene(objects, k, image_size, *, plane, light, ambient=0.35, max_depth=3.0,
-                 with_color=True):
+def render_scene(
+    objects, k, image_size, *, plane, light, ambient=0.35, max_depth=3.0, with_color=True
+):
     """Ray cast objects standing on a plane.
 
     Args:
@@ -86,8 +91,9 @@ def render_scene(objects, k, image_size, *, plane, light, ambient=0.35, max_dept
     depth[plane_hit] = z_plane[plane_hit]
     if with_color:
         pts = dirs[plane_hit] * z_plane[plane_hit, None]
-        color[plane_hit] = _shade(colour_fn(pts), np.broadcast_to(normal, pts.shape),
-                                  dirs[plane_hit], light, ambient)
+        color[plane_hit] = _shade(
+            colour_fn(pts), np.broadcast_to(normal, pts.shape), dirs[plane_hit], light, ambient
+        )
         # background beyond the plane: a dim vertical gradient
         vv = np.broadcast_to(np.arange(h)[:, None], (h, w))
         color[~plane_hit] = (0.25 + 0.2 * vv[~plane_hit, None] / h) * np.array([0.8, 0.85, 1.0])

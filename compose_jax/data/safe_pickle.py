@@ -55,8 +55,20 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
 
 _NUMPY_SCALARS = {
-    "float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16",
-    "uint32", "uint64", "bool_", "str_", "bytes_",
+    "float16",
+    "float32",
+    "float64",
+    "int8",
+    "int16",
+    "int32",
+    "int64",
+    "uint8",
+    "uint16",
+    "uint32",
+    "uint64",
+    "bool_",
+    "str_",
+    "bytes_",
 }
 
 

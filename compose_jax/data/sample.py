@@ -70,7 +70,9 @@ def extract_points(depth, inst_mask, intrinsics, rng, *, num_points, crop_size=N
       valid pixels.
     """
     if depth.shape != inst_mask.shape:
-        raise ValueError(f"inst_mask: expected shape {depth.shape} like depth, got {inst_mask.shape}")
+        raise ValueError(
+            f"inst_mask: expected shape {depth.shape} like depth, got {inst_mask.shape}"
+        )
     bbox = mask_bbox(inst_mask)
     if bbox is None:
         return None

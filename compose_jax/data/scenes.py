@@ -48,8 +48,12 @@ def _hsv_to_rgb(hsv):
     i = np.floor(h).astype(int) % 6
     f = h - np.floor(h)
     p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
-    table = np.stack([np.stack(c, -1) for c in
-                      ([v, t, p], [q, v, p], [p, v, t], [p, q, v], [t, p, v], [v, p, q])])
+    table = np.stack(
+        [
+            np.stack(c, -1)
+            for c in ([v, t, p], [q, v, p], [p, v, t], [p, q, v], [t, p, v], [v, p, q])
+        ]
+    )
     return np.take_along_axis(table, i[None, ..., None].repeat(3, -1), 0)[0]
 
 
@@ -103,7 +107,9 @@ def _camera(rng, centre, spread):
     elev = np.deg2rad(rng.uniform(25.0, 70.0))
     az = rng.uniform(0, 2 * np.pi)
     dist = rng.uniform(0.55, 0.95) + 1.2 * spread
-    pos = centre + dist * np.array([np.cos(elev) * np.sin(az), np.sin(elev), np.cos(elev) * np.cos(az)])
+    pos = centre + dist * np.array(
+        [np.cos(elev) * np.sin(az), np.sin(elev), np.cos(elev) * np.cos(az)]
+    )
     target = centre + rng.normal(0, 0.02, 3)
     fwd = (target - pos) / np.linalg.norm(target - pos)
     right = np.cross(fwd, [0.0, 1.0, 0.0])
@@ -125,14 +131,25 @@ def _plane_colour_fn(rng, r_cw, cam_pos):
         if wood:
             t = 0.5 + 0.5 * np.sin(freq * world[:, 0] + 2 * np.sin(3 * world[:, 2]))
         else:
-            t = ((np.floor(world[:, 0] * freq / 2) + np.floor(world[:, 2] * freq / 2)) % 2)
+            t = (np.floor(world[:, 0] * freq / 2) + np.floor(world[:, 2] * freq / 2)) % 2
         return a + (b - a) * t[:, None]
 
     return colour
 
 
-def make_scene(rng, *, split_id, num_shapes, intrinsics, image_size, min_objects=1,
-               max_objects=4, depth_noise=True, handle_min_pixels=4, with_color=True):
+def make_scene(
+    rng,
+    *,
+    split_id,
+    num_shapes,
+    intrinsics,
+    image_size,
+    min_objects=1,
+    max_objects=4,
+    depth_noise=True,
+    handle_min_pixels=4,
+    with_color=True,
+):
     """Draw and render one procedural frame.
 
     Args:
@@ -147,10 +164,15 @@ def make_scene(rng, *, split_id, num_shapes, intrinsics, image_size, min_objects
       ``Frame``.
     """
     if not 1 <= min_objects <= max_objects:
-        raise ValueError(f"min_objects/max_objects: expected 1 <= min <= max, got {min_objects}, {max_objects}")
+        raise ValueError(
+            f"min_objects/max_objects: expected 1 <= min <= max, got {min_objects}, {max_objects}"
+        )
     n = int(rng.integers(min_objects, max_objects + 1))
     cats = rng.integers(0, len(CATEGORIES), n)
-    shapes = [cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes)))) for c in cats]
+    shapes = [
+        cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))))
+        for c in cats
+    ]
     scales = [float(rng.uniform(*SCALE_RANGE[c])) for c in cats]
     spots = _place(rng, shapes, scales)
     keep = [i for i, s in enumerate(spots) if s is not None]
@@ -167,15 +189,30 @@ def make_scene(rng, *, split_id, num_shapes, intrinsics, image_size, min_objects
         r = r_cw @ world[slot][0]
         t = r_cw @ (world[slot][1] - cam_pos)
         poses.append((r, t))
-        objects.append(_render.RenderedObject(shapes[i].mesh.vertices, shapes[i].mesh.faces,
-                                              shapes[i].part_ids, _face_albedo(shapes[i], rng),
-                                              r, t, scales[i]))
+        objects.append(
+            _render.RenderedObject(
+                shapes[i].mesh.vertices,
+                shapes[i].mesh.faces,
+                shapes[i].part_ids,
+                _face_albedo(shapes[i], rng),
+                r,
+                t,
+                scales[i],
+            )
+        )
     normal = r_cw @ np.array([0.0, 1.0, 0.0])
     plane = (normal, float(normal @ (r_cw @ -cam_pos)), _plane_colour_fn(rng, r_cw, cam_pos))
     light_w = np.array([rng.normal(0, 0.5), 1.0, rng.normal(0, 0.5)])
     light = r_cw @ (light_w / np.linalg.norm(light_w))
-    out = _render.render_scene(objects, intrinsics, image_size, plane=plane, light=light,
-                               ambient=float(rng.uniform(0.25, 0.5)), with_color=with_color)
+    out = _render.render_scene(
+        objects,
+        intrinsics,
+        image_size,
+        plane=plane,
+        light=light,
+        ambient=float(rng.uniform(0.25, 0.5)),
+        with_color=with_color,
+    )
     gain, noise_rng = rng.uniform(0.8, 1.2), np.random.default_rng(rng.integers(2**63))
     color = None
     if with_color:
@@ -186,7 +223,24 @@ def make_scene(rng, *, split_id, num_shapes, intrinsics, image_size, min_objects
     for slot, i in enumerate(keep):
         c = int(cats[i])
         vis = bool(out.part_pixels[slot] >= handle_min_pixels) if c == MUG_ID else True
-        instances.append(Instance(c, shapes[i], poses[slot][0], poses[slot][1], scales[i],
-                                  scales[i] * shapes[i].extents, vis, slot + 1))
-    return Frame(depth, out.depth, out.mask, out.coord, color, np.asarray(intrinsics, np.float64),
-                 tuple(instances))
+        instances.append(
+            Instance(
+                c,
+                shapes[i],
+                poses[slot][0],
+                poses[slot][1],
+                scales[i],
+                scales[i] * shapes[i].extents,
+                vis,
+                slot + 1,
+            )
+        )
+    return Frame(
+        depth,
+        out.depth,
+        out.mask,
+        out.coord,
+        color,
+        np.asarray(intrinsics, np.float64),
+        tuple(instances),
+    )

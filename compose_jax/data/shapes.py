@@ -108,8 +108,16 @@ def _can(rng):
     r = 0.5
     h = 2 * r * rng.uniform(1.15, 2.0)
     rim = rng.uniform(0.82, 0.92)
-    prof = [[0, 0], [r * rim, 0], [r, 0.05 * h], [r, 0.94 * h], [r * (rim + 0.04), h],
-            [r * (rim - 0.04), h], [r * (rim - 0.04), 0.985 * h], [0, 0.985 * h]]
+    prof = [
+        [0, 0],
+        [r * rim, 0],
+        [r, 0.05 * h],
+        [r, 0.94 * h],
+        [r * (rim + 0.04), h],
+        [r * (rim - 0.04), h],
+        [r * (rim - 0.04), 0.985 * h],
+        [0, 0.985 * h],
+    ]
     return _lathe(prof, 40), None
 
 
@@ -144,10 +152,16 @@ def _camera(rng):
     lens_r = height * rng.uniform(0.22, 0.36)
     lens_len = rng.uniform(0.12, 0.45)
     lens_tf = trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])
-    lens_tf[:3, 3] = [depth / 2 + lens_len / 2, height * rng.uniform(0.42, 0.55), rng.uniform(-0.15, 0.15)]
+    lens_tf[:3, 3] = [
+        depth / 2 + lens_len / 2,
+        height * rng.uniform(0.42, 0.55),
+        rng.uniform(-0.15, 0.15),
+    ]
     lens = trimesh.creation.cylinder(radius=lens_r, height=lens_len, sections=24, transform=lens_tf)
-    vf = _box([depth * 0.6, height * rng.uniform(0.1, 0.25), width * rng.uniform(0.2, 0.35)],
-              [0, height, rng.uniform(-0.1, 0.1)])
+    vf = _box(
+        [depth * 0.6, height * rng.uniform(0.1, 0.25), width * rng.uniform(0.2, 0.35)],
+        [0, height, rng.uniform(-0.1, 0.1)],
+    )
     vf.apply_translation([0, vf.extents[1] / 2, 0])
     btn_tf = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
     btn_tf[:3, 3] = [0, height + 0.03, width * 0.35]
@@ -171,7 +185,9 @@ def _laptop(rng):
     out = np.array([-np.cos(lean), -np.sin(lean), 0.0])  # screen back side
     centre = hinge + up * screen_h / 2 + out * screen_t / 2
     screen = _box([screen_t, screen_h, width], centre, angle_z=lean)
-    parts = np.concatenate([np.zeros(len(base.faces), np.int8), np.ones(len(screen.faces), np.int8)])
+    parts = np.concatenate(
+        [np.zeros(len(base.faces), np.int8), np.ones(len(screen.faces), np.int8)]
+    )
     return trimesh.util.concatenate([base, screen]), parts
 
 

@@ -34,8 +34,16 @@ def _generate(dataset, start, stop, path):
     return len(samples), skipped
 
 
-def write_shards(dataset, out_dir, num_frames, *, frames_per_shard=64, num_workers=1,
-                 progress=None, mp_context="forkserver"):
+def write_shards(
+    dataset,
+    out_dir,
+    num_frames,
+    *,
+    frames_per_shard=64,
+    num_workers=1,
+    progress=None,
+    mp_context="forkserver",
+):
     """Generate frames 0..num_frames-1 of ``dataset`` (augmentation off) into shards.
 
     Args:
@@ -51,7 +59,9 @@ def write_shards(dataset, out_dir, num_frames, *, frames_per_shard=64, num_worke
     if dataclasses.is_dataclass(dataset) and getattr(dataset, "augment", None) is not False:
         dataset = dataclasses.replace(dataset, augment=False)
     os.makedirs(out_dir, exist_ok=True)
-    bounds = [(a, min(a + frames_per_shard, num_frames)) for a in range(0, num_frames, frames_per_shard)]
+    bounds = [
+        (a, min(a + frames_per_shard, num_frames)) for a in range(0, num_frames, frames_per_shard)
+    ]
     paths = [os.path.join(out_dir, f"shard_{i:05d}") for i in range(len(bounds))]
     results = [None] * len(bounds)
     if num_workers == 0:
@@ -62,16 +72,23 @@ def write_shards(dataset, out_dir, num_frames, *, frames_per_shard=64, num_worke
     else:
         ctx = multiprocessing.get_context(mp_context)
         with concurrent.futures.ProcessPoolExecutor(num_workers, mp_context=ctx) as pool:
-            futs = {pool.submit(_generate, dataset, a, b, p): i for i, ((a, b), p) in enumerate(zip(bounds, paths))}
+            futs = {
+                pool.submit(_generate, dataset, a, b, p): i
+                for i, ((a, b), p) in enumerate(zip(bounds, paths))
+            }
             for fut in concurrent.futures.as_completed(futs):
                 i = futs[fut]
                 results[i] = fut.result()
                 if progress:
                     progress(bounds[i][1] - bounds[i][0])
     settings = dataclasses.asdict(dataset) if dataclasses.is_dataclass(dataset) else {}
-    index = {"format": _FORMAT, "num_frames": int(num_frames),
-             "shard_sizes": [int(r[0]) for r in results], "skipped": int(sum(r[1] for r in results)),
-             "dataset": json.loads(json.dumps(settings, default=str))}
+    index = {
+        "format": _FORMAT,
+        "num_frames": int(num_frames),
+        "shard_sizes": [int(r[0]) for r in results],
+        "skipped": int(sum(r[1] for r in results)),
+        "dataset": json.loads(json.dumps(settings, default=str)),
+    }
     with open(os.path.join(out_dir, "index.json"), "w") as f:
         json.dump(index, f, indent=1)
     return index
@@ -88,7 +105,9 @@ class ShardDataset:
         with open(index_path) as f:
             self.index = json.load(f)
         if self.index.get("format") != _FORMAT:
-            raise ValueError(f"{index_path}: expected format {_FORMAT!r}, got {self.index.get('format')!r}")
+            raise ValueError(
+                f"{index_path}: expected format {_FORMAT!r}, got {self.index.get('format')!r}"
+            )
         self.offsets = np.cumsum([0] + self.index["shard_sizes"])
         self._maps = {}
 
@@ -108,7 +127,9 @@ class ShardDataset:
         if shard not in self._maps:
             folder = os.path.join(self.path, f"shard_{shard:05d}")
             names = [n[:-4] for n in sorted(os.listdir(folder)) if n.endswith(".npy")]
-            self._maps[shard] = {n: np.load(os.path.join(folder, n + ".npy"), mmap_mode="r") for n in names}
+            self._maps[shard] = {
+                n: np.load(os.path.join(folder, n + ".npy"), mmap_mode="r") for n in names
+            }
         return self._maps[shard]
 
     def load_item(self, index, epoch=0):
@@ -120,5 +141,7 @@ class ShardDataset:
         row = index - int(self.offsets[shard])
         sample = {k: np.array(v[row]) for k, v in arrays.items() if k != "frame_index"}
         if self.augment:
-            sample = augment_sample(sample, np.random.default_rng([self.seed, 6, int(index), int(epoch)]))
+            sample = augment_sample(
+                sample, np.random.default_rng([self.seed, 6, int(index), int(epoch)])
+            )
         return [sample], 0

@@ -15,10 +15,16 @@ def _sample(rng):
     size = np.array([0.1, 0.2, 0.1])
     s = np.linalg.norm(size)
     obs = s * m @ r.T + t
-    return {"points": obs[:30].astype(np.float32), "model_points": m.astype(np.float32),
-            "model_obs": obs.astype(np.float32), "rotation": r.astype(np.float32),
-            "translation": t.astype(np.float32), "size": size.astype(np.float32),
-            "scale": np.float32(s), "rgb": rng.normal(size=(8, 8, 3)).astype(np.float32) * 0.5}
+    return {
+        "points": obs[:30].astype(np.float32),
+        "model_points": m.astype(np.float32),
+        "model_obs": obs.astype(np.float32),
+        "rotation": r.astype(np.float32),
+        "translation": t.astype(np.float32),
+        "size": size.astype(np.float32),
+        "scale": np.float32(s),
+        "rgb": rng.normal(size=(8, 8, 3)).astype(np.float32) * 0.5,
+    }
 
 
 def test_augmentation_is_consistent():
@@ -28,17 +34,24 @@ def test_augmentation_is_consistent():
         a = augment_sample(s, np.random.default_rng(seed))
         np.testing.assert_allclose(a["rotation"] @ a["rotation"].T, np.eye(3), atol=1e-5)
         np.testing.assert_allclose(a["scale"], np.linalg.norm(a["size"]), rtol=1e-5)
-        np.testing.assert_allclose(a["model_obs"], a["scale"] * s["model_points"] @ a["rotation"].T
-                                   + a["translation"], atol=1e-5)
+        np.testing.assert_allclose(
+            a["model_obs"],
+            a["scale"] * s["model_points"] @ a["rotation"].T + a["translation"],
+            atol=1e-5,
+        )
         # points got the same motion as M_obs, up to the clipped 1 mm noise
         err = np.abs(a["points"] - a["model_obs"][:30])
         assert err.max() <= 0.005 + 1e-6 and err.max() > 0
         assert 0.8 <= a["scale"] / s["scale"] <= 1.2
         rel = a["rotation"] @ s["rotation"].T
-        assert np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))) <= 20 * np.sqrt(3) + 1e-3
+        assert (
+            np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))) <= 20 * np.sqrt(3) + 1e-3
+        )
         assert not np.allclose(a["rgb"], s["rgb"])
-    np.testing.assert_array_equal(augment_sample(s, np.random.default_rng(3))["points"],
-                                  augment_sample(s, np.random.default_rng(3))["points"])
+    np.testing.assert_array_equal(
+        augment_sample(s, np.random.default_rng(3))["points"],
+        augment_sample(s, np.random.default_rng(3))["points"],
+    )
 
 
 def test_euler_and_colour_jitter_ranges():

@@ -17,25 +17,31 @@ _TO_HOUSECAT = {0: 2, 1: 4, 2: 1, 3: 3, 4: 1, 5: 4}
 def _write_scene(root, scene, ds, frames):
     d = os.path.join(root, scene)
     fx, fy, cx, cy = ds.k
-    np.savetxt(os.path.join(os.makedirs(d, exist_ok=True) or d, "intrinsics.txt"),
-               [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    np.savetxt(
+        os.path.join(os.makedirs(d, exist_ok=True) or d, "intrinsics.txt"),
+        [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+    )
     meta = {}
     for n in frames:
         fr = ds.frame(n, with_color=True)
         name = f"{n:06d}"
         write_png(os.path.join(d, "rgb", name + ".png"), fr.color)
-        write_png(os.path.join(d, "depth", name + ".png"), np.round(fr.depth * 1000).astype(np.uint16))
+        write_png(
+            os.path.join(d, "depth", name + ".png"), np.round(fr.depth * 1000).astype(np.uint16)
+        )
         ids = [100 * n + i.mask_id for i in fr.instances]
         inst = np.zeros(fr.mask.shape, np.uint8)
         for i, iid in zip(fr.instances, ids):
             inst[fr.mask == i.mask_id] = iid % 256
         write_png(os.path.join(d, "instance", name + ".png"), np.repeat(inst[..., None], 3, -1))
-        labels = {"class_ids": np.array([_TO_HOUSECAT[i.category] for i in fr.instances]),
-                  "instance_ids": [iid % 256 for iid in ids],
-                  "rotations": np.array([i.rotation for i in fr.instances]),
-                  "translations": np.array([i.translation for i in fr.instances]),
-                  "gt_scales": np.array([i.size for i in fr.instances]),
-                  "bboxes": np.zeros((len(ids), 4))}
+        labels = {
+            "class_ids": np.array([_TO_HOUSECAT[i.category] for i in fr.instances]),
+            "instance_ids": [iid % 256 for iid in ids],
+            "rotations": np.array([i.rotation for i in fr.instances]),
+            "translations": np.array([i.translation for i in fr.instances]),
+            "gt_scales": np.array([i.size for i in fr.instances]),
+            "bboxes": np.zeros((len(ids), 4)),
+        }
         os.makedirs(os.path.join(d, "labels"), exist_ok=True)
         with open(os.path.join(d, "labels", name + "_label.pkl"), "wb") as f:
             pickle.dump(labels, f)
@@ -62,8 +68,15 @@ def housecat_root(tmp_path_factory, small):
 
 def test_reader_recovers_poses_and_models(housecat_root, small):
     root, ds = housecat_root
-    reader = HouseCat6DDataset(root, split="test", image_size=(120, 160), num_points=64,
-                               num_model_points=128, crop_size=32, with_rgb=True)
+    reader = HouseCat6DDataset(
+        root,
+        split="test",
+        image_size=(120, 160),
+        num_points=64,
+        num_model_points=128,
+        crop_size=32,
+        with_rgb=True,
+    )
     assert reader.num_items == 3
     for n in range(3):
         got, _ = reader.load_item(n)

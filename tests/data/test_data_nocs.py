@@ -13,7 +13,9 @@ from compose_jax.data.safe_pickle import UnsafePickleError
 
 
 def _reader(root, **kw):
-    args = dict(num_points=64, num_model_points=128, crop_size=32, image_size=(120, 160), split="val")
+    args = dict(
+        num_points=64, num_model_points=128, crop_size=32, image_size=(120, 160), split="val"
+    )
     args.update(kw)
     return NocsDataset(str(root), "camera", **args)
 
@@ -54,8 +56,19 @@ def test_reader_matches_generator(camera_root, small_val):
             # reader points are back-projected pixels of the generator's instance
             inst = [i for i in frame.instances if i.category == int(g["category"])]
             canon = (r["points"] - r["translation"]) @ r["rotation"] / r["scale"]
-            ref = np.concatenate([observed_nocs(frame.depth, frame.mask == i.mask_id, frame.intrinsics,
-                                                i.rotation, i.translation, i.scale) for i in inst])
+            ref = np.concatenate(
+                [
+                    observed_nocs(
+                        frame.depth,
+                        frame.mask == i.mask_id,
+                        frame.intrinsics,
+                        i.rotation,
+                        i.translation,
+                        i.scale,
+                    )
+                    for i in inst
+                ]
+            )
             d = np.linalg.norm(canon[:, None] - ref[None], axis=-1).min(1)
             assert d.max() < 1e-4
             assert r["rgb"].shape == (32, 32, 3)
@@ -68,8 +81,10 @@ def test_detections_and_occlusion(camera_root):
     assert len(dets) == len(result["pred_class_ids"])
     kept = [d for d in dets if d is not None]
     assert kept and all(d["points"].shape == (64, 3) for d in kept)
-    np.testing.assert_array_equal([d["category"] + 1 for d in dets if d is not None],
-                                  [c for c, d in zip(result["pred_class_ids"], dets) if d is not None])
+    np.testing.assert_array_equal(
+        [d["category"] + 1 for d in dets if d is not None],
+        [c for c, d in zip(result["pred_class_ids"], dets) if d is not None],
+    )
     occ = _reader(camera_root, occlusion=0.25)
     full, cut = reader.load_item(0)[0], occ.load_item(0)[0]
     assert len(full) == len(cut)

@@ -40,8 +40,13 @@ def test_malicious_pickle_runs_nothing(tmp_path, exploit):
 
 @pytest.mark.parametrize("protocol", [2, 4, 5])
 def test_numpy_and_containers_round_trip(protocol):
-    data = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": [np.int64(3), 1.5, "m"],
-            "c": (np.eye(3), None, True), "d": {"e": np.array(["x", "yz"])}, "f": {1, 2}}
+    data = {
+        "a": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "b": [np.int64(3), 1.5, "m"],
+        "c": (np.eye(3), None, True),
+        "d": {"e": np.array(["x", "yz"])},
+        "f": {1, 2},
+    }
     out = safe_loads(pickle.dumps(data, protocol=protocol))
     np.testing.assert_array_equal(out["a"], data["a"])
     assert out["a"].dtype == np.float32 and out["b"] == data["b"] and out["f"] == {1, 2}

@@ -20,7 +20,9 @@ def test_render_geometry_is_consistent(small_val):
         cam = backproject(frame.depth, rows, cols, frame.intrinsics)
         canon = frame.coord[rows, cols].astype(np.float64)
         # the NOCS map and the depth describe the same surface point: y = s R x + t
-        np.testing.assert_allclose(inst.scale * canon @ inst.rotation.T + inst.translation, cam, atol=2e-4)
+        np.testing.assert_allclose(
+            inst.scale * canon @ inst.rotation.T + inst.translation, cam, atol=2e-4
+        )
         assert np.all(np.abs(canon) <= inst.shape.extents / 2 + 1e-4)
         np.testing.assert_allclose(inst.rotation @ inst.rotation.T, np.eye(3), atol=1e-9)
         np.testing.assert_allclose(np.linalg.norm(inst.size), inst.scale, rtol=1e-9)
@@ -52,16 +54,29 @@ def test_sample_contract_and_geometry(small):
     samples, skipped = ds.load_item(1)
     assert samples and skipped >= 0
     s = samples[0]
-    want = {"points": ((64, 3), np.float32), "category": ((), np.int32), "rotation": ((3, 3), np.float32),
-            "translation": ((3,), np.float32), "size": ((3,), np.float32), "scale": ((), np.float32),
-            "model_points": ((128, 3), np.float32), "model_obs": ((128, 3), np.float32),
-            "handle_visible": ((), np.bool_), "bbox": ((4,), np.int32), "rgb": ((32, 32, 3), np.float32),
-            "choose": ((64,), np.int32)}
+    want = {
+        "points": ((64, 3), np.float32),
+        "category": ((), np.int32),
+        "rotation": ((3, 3), np.float32),
+        "translation": ((3,), np.float32),
+        "size": ((3,), np.float32),
+        "scale": ((), np.float32),
+        "model_points": ((128, 3), np.float32),
+        "model_obs": ((128, 3), np.float32),
+        "handle_visible": ((), np.bool_),
+        "bbox": ((4,), np.int32),
+        "rgb": ((32, 32, 3), np.float32),
+        "choose": ((64,), np.int32),
+    }
     assert set(want) == set(s) and set(BATCH_KEYS) <= set(s)
     for k, (shape, dtype) in want.items():
         assert np.shape(s[k]) == shape and np.asarray(s[k]).dtype == dtype, k
     for s in samples:
-        np.testing.assert_allclose(s["model_obs"], s["scale"] * s["model_points"] @ s["rotation"].T + s["translation"], atol=1e-5)
+        np.testing.assert_allclose(
+            s["model_obs"],
+            s["scale"] * s["model_points"] @ s["rotation"].T + s["translation"],
+            atol=1e-5,
+        )
         # observed points lie on the posed model surface (within model sampling density)
         d = np.linalg.norm(s["points"][:, None] - s["model_obs"][None], axis=-1).min(1)
         assert np.median(d) < 0.12 * s["scale"]
@@ -100,8 +115,10 @@ def test_skipped_instances_are_counted(small):
     for n in range(6):
         samples, skipped = ds.load_item(n)
         frame = ds.frame(n)
-        visible = sum(((frame.mask == i.mask_id) & (frame.depth > 0)).sum() > MIN_VALID_PIXELS
-                      for i in frame.instances)
+        visible = sum(
+            ((frame.mask == i.mask_id) & (frame.depth > 0)).sum() > MIN_VALID_PIXELS
+            for i in frame.instances
+        )
         assert len(samples) + skipped == len(frame.instances)
         assert len(samples) <= visible
     # nearly full OccAug leaves <= 16 pixels for every instance: all skipped, none crash

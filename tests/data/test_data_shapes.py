@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from compose_jax.data import CATEGORIES, PRIOR_EXTENTS, make_shape, sample_model_points, shape_instance_id
+from compose_jax.data import (
+    CATEGORIES,
+    PRIOR_EXTENTS,
+    make_shape,
+    sample_model_points,
+    shape_instance_id,
+)
 from compose_jax.data.shapes import farthest_point_sampling
 
 N_PER_FAMILY = 12
@@ -23,7 +29,9 @@ def test_normalised_watertight_and_prior_extents(category):
         assert all(part.is_watertight for part in s.mesh.split(only_watertight=False))
         assert s.part_ids.shape == (len(s.mesh.faces),)
     mean = np.mean([s.extents for s in shapes], axis=0)
-    np.testing.assert_allclose(mean, PRIOR_EXTENTS[category], atol=0.06, err_msg=CATEGORIES[category])
+    np.testing.assert_allclose(
+        mean, PRIOR_EXTENTS[category], atol=0.06, err_msg=CATEGORIES[category]
+    )
     # intra-class variation: proportions really differ between instances
     assert np.std([s.extents for s in shapes], axis=0).max() > 0.02
 
@@ -37,7 +45,11 @@ def _part_centre(s, part):
 def test_axis_conventions():
     for s in _family(5):  # mug: handle towards +x, in the x-y plane
         c, tri = _part_centre(s, 1)
-        assert c[0] > 0.15 and abs(c[2]) < 0.02 and tri[:, 0].max() == pytest.approx(s.mesh.bounds[1, 0], abs=1e-9)
+        assert (
+            c[0] > 0.15
+            and abs(c[2]) < 0.02
+            and tri[:, 0].max() == pytest.approx(s.mesh.bounds[1, 0], abs=1e-9)
+        )
     for s in _family(2):  # camera: lens towards +x, body width along z
         lens, lv = _part_centre(s, 1)
         body, _ = _part_centre(s, 0)
@@ -54,7 +66,9 @@ def test_axis_conventions():
     for s in _family(0):  # bottle: narrow neck/cap at +y
         top = v(s)[v(s)[:, 1] > 0.4]
         bottom = v(s)[v(s)[:, 1] < -0.3]
-        assert np.hypot(top[:, 0], top[:, 2]).max() < 0.6 * np.hypot(bottom[:, 0], bottom[:, 2]).max()
+        assert (
+            np.hypot(top[:, 0], top[:, 2]).max() < 0.6 * np.hypot(bottom[:, 0], bottom[:, 2]).max()
+        )
     for s in _family(1):  # bowl: opening (widest rim) at +y, narrow foot at -y
         top = v(s)[v(s)[:, 1] > s.mesh.bounds[1, 1] - 0.01]
         foot = v(s)[v(s)[:, 1] < s.mesh.bounds[0, 1] + 0.01]
