@@ -28,6 +28,9 @@ __all__ = ["NonFiniteLossError", "run_training", "stop_on_signals"]
 log = logging.getLogger("compose_jax.train")
 
 
+_SHOWN = ("loss", "rot_err_deg", "trans_err_cm", "acc_5deg_2cm", "acc_10deg_5cm", "cd_x1e3")
+
+
 class NonFiniteLossError(RuntimeError):
     """Too many consecutive training steps had a non-finite loss or gradient."""
 
@@ -148,7 +151,8 @@ def run_training(
         writer.write("val", step, scalars | {"eval_time_s": time.perf_counter() - t0})
         plot_curves(metrics_path, png_path)
         if bar is not None:
-            bar.write(f"step {step}: val " + ", ".join(f"{k} {v:.4g}" for k, v in scalars.items()))
+            shown = [k for k in _SHOWN if k in scalars] or sorted(scalars)
+            bar.write(f"step {step} val: " + ", ".join(f"{k} {scalars[k]:.4g}" for k in shown))
 
     try:
         with stop_on_signals() as stop:

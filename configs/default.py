@@ -1,0 +1,37 @@
+"""The main job: ComPose (paper architecture, depth-only, D = 128) on the procedural benchmark.
+
+Sized so `bin/train --config configs/default.py --workdir runs/demo` finishes on a 2-core CPU in
+about a quarter of an hour and visibly learns (docs/readme_train.md says what it reaches). The
+network is the paper's; only the run is shorter and the batch smaller than the paper's 200k x 24.
+
+Variants (`--config configs/default.py:VARIANT[,VARIANT]`):
+  paper      the paper's schedule on the procedural data: batch 24, 200k steps (for a GPU);
+  rgbd       the RGB-D network (D = 256, image branch) on procedural colour crops;
+  runlocal   tiny widths and six steps, for smoke runs and tests;
+  <ablation> any name in compose_jax.models.ABLATIONS (static_query, pointr, adapointr, ...).
+"""
+
+from compose_jax._train_config import apply_variants, base_config
+
+
+def get_config(arg=None):
+    c = base_config()
+    c.data.dataset = "procedural"
+    c.data.batch_size = 8
+    c.data.num_workers = 1
+    c.data.val_frames = 8
+    c.optim.warmup_steps = 50
+    c.train.num_steps = 600
+    c.train.log_every = 10
+    c.train.plot_every = 3
+    c.train.eval_every = 200
+    c.train.eval_batches = 0
+    c.train.checkpoint_every = 100
+    names = [a for a in (arg or "").split(",") if a]
+    if "paper" in names:
+        names.remove("paper")
+        full = base_config()
+        c.data.batch_size, c.data.num_workers = full.data.batch_size, 4
+        c.optim.warmup_steps = full.optim.warmup_steps
+        c.train.update(full.train)
+    return apply_variants(c, ",".join(names))

@@ -1,0 +1,19 @@
+"""The paper's HouseCat6D setting: 10 categories, otherwise the REAL275 recipe (batch 24, Adam
+1e-3, cosine over 200k, D = 128 depth-only / 256 RGB-D). Symmetric classes for the NOCS loss
+(yaw removal) are bottle, can and glass (ids 1, 2, 7), as in the HouseCat6D toolbox.
+
+Needs the dataset in its published layout under `--config.data.root` (docs/readme_data.md).
+Variants: `depth` (default), `rgbd`, `runlocal`, and the model ablations.
+"""
+
+from compose_jax._train_config import apply_variants, base_config
+
+
+def get_config(arg=None):
+    c = base_config()
+    c.model.num_categories = 10
+    c.data.dataset = "housecat6d"
+    c.data.root = "data/HouseCat6D"
+    c.data.symmetric_categories = (1, 2, 7)
+    c.data.num_workers = 4
+    return apply_variants(c, arg)

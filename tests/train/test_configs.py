@@ -1,0 +1,63 @@
+"""Config files: every file and variant builds a valid ComPoseConfig; flag overrides work."""
+
+import pathlib
+
+import pytest
+from absl import flags
+from ml_collections import config_flags
+
+from compose_jax._train_config import apply_variants, base_config, model_config
+from compose_jax.models import ABLATIONS
+
+pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarning")
+
+CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
+FILES = ["default.py", "real275.py", "camera25.py", "housecat6d.py"]
+
+
+def parse(argv):
+    fv = flags.FlagValues()
+    argv = ["prog", *argv]  # the override flags are found in sys_argv (sys.argv by default)
+    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
+    fv(argv)
+    return fv.config
+
+
+@pytest.mark.parametrize("name", FILES)
+@pytest.mark.parametrize("variant", ["", "rgbd", "runlocal", "rgbd,runlocal", *ABLATIONS])
+def test_every_file_and_variant_builds(name, variant):
+    c = parse([f"--config={CONFIGS / name}" + (f":{variant}" if variant else "")])
+    m = model_config(c)  # ComPoseConfig validates its own consistency
+    assert m.use_rgb == ("rgbd" in variant)
+    assert m.feature_dim == (32 if "runlocal" in variant else 256 if "rgbd" in variant else 128)
+    assert m.num_categories == (10 if name == "housecat6d.py" else 6)
+    if variant in ABLATIONS:
+        assert model_config(c) != model_config(parse([f"--config={CONFIGS / name}"]))
+
+
+def test_paper_settings():
+    c = parse([f"--config={CONFIGS / 'real275.py'}"])
+    assert (c.data.batch_size, c.optim.learning_rate, c.train.num_steps) == (24, 1e-3, 200_000)
+    assert model_config(c).loss_weights == (15.0, 1.0, 2.0, 1.0)
+    assert 0 < c.optim.warmup_steps <= 2000
+    d = parse([f"--config={CONFIGS / 'default.py'}:paper"])
+    assert (d.data.batch_size, d.train.num_steps, d.data.dataset) == (24, 200_000, "procedural")
+
+
+def test_overrides_and_unknown_keys():
+    c = parse(
+        [
+            f"--config={CONFIGS / 'default.py'}:runlocal",
+            "--config.train.num_steps=9",
+            "--config.model.completion=static_query",
+            "--config.optim.grad_clip_norm=1.0",
+        ]
+    )
+    assert c.train.num_steps == 9 and c.optim.grad_clip_norm == 1.0
+    assert model_config(c).completion == "static_query"
+    with pytest.raises(Exception, match="no_such_field"):
+        parse([f"--config={CONFIGS / 'default.py'}", "--config.train.no_such_field=1"])
+    with pytest.raises(ValueError, match="unknown config variant"):
+        apply_variants(base_config(), "nope")
+    with pytest.raises(ValueError, match="exclude"):
+        apply_variants(base_config(), "depth,rgbd")
