@@ -18,6 +18,7 @@ import numpy as np
 from compose_jax.data._constants import BATCH_KEYS, RGB_KEYS
 
 _WORKER_DATASET = None
+_MAX_EMPTY_ITEMS = 1000
 
 
 def _init_worker(dataset):
@@ -168,11 +169,17 @@ class BatchIterator:
 
     def __next__(self):
         """The next batch dict (host numpy, batch-table keys)."""
-        batch, pos, off, skipped = [], self._position, self._offset, 0
+        batch, pos, off, skipped, empty = [], self._position, self._offset, 0, 0
         while len(batch) < self.batch_size:
             if self._exhausted(pos):
                 raise StopIteration
             samples, n_skip = self._fetch(pos)
+            empty = empty + 1 if not samples else 0
+            if empty > _MAX_EMPTY_ITEMS:
+                raise RuntimeError(
+                    f"dataset: {empty} consecutive items without a usable instance "
+                    f"(at position {pos}); check the data and the skip counts"
+                )
             if off == 0:
                 skipped += n_skip
             take = samples[off : off + self.batch_size - len(batch)]

@@ -98,49 +98,55 @@ def render_scene(
         vv = np.broadcast_to(np.arange(h)[:, None], (h, w))
         color[~plane_hit] = (0.25 + 0.2 * vv[~plane_hit, None] / h) * np.array([0.8, 0.85, 1.0])
 
-    boxes = [_project_box(o, k, image_size) for o in objects]
-    live = [i for i, b in enumerate(boxes) if b is not None]
-    if live:
-        v0 = min(boxes[i][0] for i in live)
-        u0 = min(boxes[i][1] for i in live)
-        v1 = max(boxes[i][2] for i in live)
-        u1 = max(boxes[i][3] for i in live)
-        verts, faces, owner, offset_f = [], [], [], 0
-        for i in live:
-            o = objects[i]
-            verts.append(o.scale * o.vertices @ o.rotation.T + o.translation)
-            faces.append(o.faces + offset_f)
-            owner.append(np.full(len(o.faces), i))
-            offset_f += len(o.vertices)
-        mesh = trimesh.Trimesh(np.vstack(verts), np.vstack(faces), process=False)
-        owner = np.concatenate(owner)
-        first_face = np.cumsum([0] + [len(objects[i].faces) for i in live])
-        rays = dirs[v0:v1, u0:u1].reshape(-1, 3)
-        tri, ray, loc = mesh.ray.intersects_id(
-            np.zeros_like(rays), rays, multiple_hits=False, return_locations=True
-        )
-        if len(tri):
-            rv, ru = np.divmod(ray, u1 - u0)
-            rv, ru = rv + v0, ru + u0
-            z = loc[:, 2]
-            keep = (z < depth[rv, ru]) | ~plane_hit[rv, ru]
-            tri, rv, ru, loc, z = tri[keep], rv[keep], ru[keep], loc[keep], z[keep]
-            obj_of_hit = owner[tri]
-            depth[rv, ru] = z
-            mask[rv, ru] = obj_of_hit + 1
-            albedo = np.zeros((len(tri), 3))
-            for slot, i in enumerate(live):
-                sel = obj_of_hit == i
-                o = objects[i]
-                local = tri[sel] - first_face[slot]
-                albedo[sel] = o.face_albedo[local]
-                coord[rv[sel], ru[sel]] = (loc[sel] - o.translation) @ o.rotation / o.scale
-                part_pixels[i] = int(np.sum(o.part_ids[local] == 1))
-            if with_color:
-                normals = mesh.face_normals[tri]
-                color[rv, ru] = _shade(albedo, normals, dirs[rv, ru], light, ambient)
+    hits = _cast_objects(objects, k, image_size, dirs)
+    if hits is not None:
+        obj, local, rv, ru, loc, normals = hits
+        keep = (loc[:, 2] < depth[rv, ru]) | ~plane_hit[rv, ru]
+        obj, local, rv, ru, loc, normals = (x[keep] for x in hits)
+        depth[rv, ru] = loc[:, 2]
+        mask[rv, ru] = obj + 1
+        albedo = np.zeros((len(obj), 3))
+        for i, o in enumerate(objects):
+            sel = obj == i
+            albedo[sel] = o.face_albedo[local[sel]]
+            coord[rv[sel], ru[sel]] = (loc[sel] - o.translation) @ o.rotation / o.scale
+            part_pixels[i] = int(np.sum(o.part_ids[local[sel]] == 1))
+        if with_color:
+            color[rv, ru] = _shade(albedo, normals, dirs[rv, ru], light, ambient)
     color8 = (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8) if with_color else None
     return Render(depth.astype(np.float32), mask, coord, color8, part_pixels)
+
+
+def _cast_objects(objects, k, image_size, dirs):
+    """Ray cast the pixels of the objects' projected boxes against all object meshes.
+
+    Returns (object index, local face index, row, col, hit (P, 3), face normal (P, 3)) per hit
+    pixel, or None when nothing is in view.
+    """
+    boxes = [_project_box(o, k, image_size) for o in objects]
+    live = [i for i, b in enumerate(boxes) if b is not None]
+    if not live:
+        return None
+    v0, u0 = min(boxes[i][0] for i in live), min(boxes[i][1] for i in live)
+    v1, u1 = max(boxes[i][2] for i in live), max(boxes[i][3] for i in live)
+    verts, faces, owner, local, offset = [], [], [], [], 0
+    for i in live:
+        o = objects[i]
+        verts.append(o.scale * o.vertices @ o.rotation.T + o.translation)
+        faces.append(o.faces + offset)
+        owner.append(np.full(len(o.faces), i))
+        local.append(np.arange(len(o.faces)))
+        offset += len(o.vertices)
+    mesh = trimesh.Trimesh(np.vstack(verts), np.vstack(faces), process=False)
+    rays = dirs[v0:v1, u0:u1].reshape(-1, 3)
+    tri, ray, loc = mesh.ray.intersects_id(
+        np.zeros_like(rays), rays, multiple_hits=False, return_locations=True
+    )
+    if len(tri) == 0:
+        return None
+    rv, ru = np.divmod(ray, u1 - u0)
+    owner, local = np.concatenate(owner), np.concatenate(local)
+    return owner[tri], local[tri], rv + v0, ru + u0, loc, mesh.face_normals[tri]
 
 
 @functools.lru_cache(maxsize=8)

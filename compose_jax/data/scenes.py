@@ -137,6 +137,27 @@ def _plane_colour_fn(rng, r_cw, cam_pos):
     return colour
 
 
+def _layout(rng, split_id, num_shapes, min_objects, max_objects):
+    """Draw categories, shapes, scales and world poses; returns kept (category, shape, scale,
+    r_wo, t_wo) tuples (objects whose footprint did not fit are dropped)."""
+    n = int(rng.integers(min_objects, max_objects + 1))
+    cats = rng.integers(0, len(CATEGORIES), n)
+    shapes = [
+        cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))))
+        for c in cats
+    ]
+    scales = [float(rng.uniform(*SCALE_RANGE[c])) for c in cats]
+    spots = _place(rng, shapes, scales)
+    out = []
+    for c, shape, scale, spot in zip(cats, shapes, scales, spots):
+        if spot is None:
+            continue
+        r_wo = _rot_y(rng.uniform(0, 2 * np.pi))
+        t_wo = np.array([spot[0][0], scale * shape.extents[1] / 2, spot[0][1]])
+        out.append((int(c), shape, scale, r_wo, t_wo))
+    return out
+
+
 def make_scene(
     rng,
     *,
@@ -167,50 +188,35 @@ def make_scene(
         raise ValueError(
             f"min_objects/max_objects: expected 1 <= min <= max, got {min_objects}, {max_objects}"
         )
-    n = int(rng.integers(min_objects, max_objects + 1))
-    cats = rng.integers(0, len(CATEGORIES), n)
-    shapes = [
-        cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))))
-        for c in cats
-    ]
-    scales = [float(rng.uniform(*SCALE_RANGE[c])) for c in cats]
-    spots = _place(rng, shapes, scales)
-    keep = [i for i, s in enumerate(spots) if s is not None]
-    world = []
-    for i in keep:
-        r_wo = _rot_y(rng.uniform(0, 2 * np.pi))
-        t_wo = np.array([spots[i][0][0], scales[i] * shapes[i].extents[1] / 2, spots[i][0][1]])
-        world.append((r_wo, t_wo))
-    centres = np.array([t for _, t in world])
+    layout = _layout(rng, split_id, num_shapes, min_objects, max_objects)
+    centres = np.array([t for *_, t in layout])
     spread = float(np.max(np.linalg.norm(centres[:, [0, 2]] - centres[:, [0, 2]].mean(0), axis=1)))
     r_cw, cam_pos = _camera(rng, centres.mean(0), spread)
-    objects, poses = [], []
-    for slot, i in enumerate(keep):
-        r = r_cw @ world[slot][0]
-        t = r_cw @ (world[slot][1] - cam_pos)
-        poses.append((r, t))
-        objects.append(
-            _render.RenderedObject(
-                shapes[i].mesh.vertices,
-                shapes[i].mesh.faces,
-                shapes[i].part_ids,
-                _face_albedo(shapes[i], rng),
-                r,
-                t,
-                scales[i],
-            )
+    poses = [(r_cw @ r_wo, r_cw @ (t_wo - cam_pos)) for *_, r_wo, t_wo in layout]
+    objects = [
+        _render.RenderedObject(
+            shape.mesh.vertices,
+            shape.mesh.faces,
+            shape.part_ids,
+            _face_albedo(shape, rng),
+            r,
+            t,
+            scale,
         )
+        for (_, shape, scale, _, _), (r, t) in zip(layout, poses)
+    ]
     normal = r_cw @ np.array([0.0, 1.0, 0.0])
     plane = (normal, float(normal @ (r_cw @ -cam_pos)), _plane_colour_fn(rng, r_cw, cam_pos))
     light_w = np.array([rng.normal(0, 0.5), 1.0, rng.normal(0, 0.5)])
     light = r_cw @ (light_w / np.linalg.norm(light_w))
+    ambient = float(rng.uniform(0.25, 0.5))
     out = _render.render_scene(
         objects,
         intrinsics,
         image_size,
         plane=plane,
         light=light,
-        ambient=float(rng.uniform(0.25, 0.5)),
+        ambient=ambient,
         with_color=with_color,
     )
     gain, noise_rng = rng.uniform(0.8, 1.2), np.random.default_rng(rng.integers(2**63))
@@ -220,27 +226,8 @@ def make_scene(
         color = np.clip(color, 0, 255).astype(np.uint8)
     depth = _render.corrupt_depth(out.depth, rng) if depth_noise else out.depth
     instances = []
-    for slot, i in enumerate(keep):
-        c = int(cats[i])
+    for slot, ((c, shape, scale, _, _), (r, t)) in enumerate(zip(layout, poses)):
         vis = bool(out.part_pixels[slot] >= handle_min_pixels) if c == MUG_ID else True
-        instances.append(
-            Instance(
-                c,
-                shapes[i],
-                poses[slot][0],
-                poses[slot][1],
-                scales[i],
-                scales[i] * shapes[i].extents,
-                vis,
-                slot + 1,
-            )
-        )
-    return Frame(
-        depth,
-        out.depth,
-        out.mask,
-        out.coord,
-        color,
-        np.asarray(intrinsics, np.float64),
-        tuple(instances),
-    )
+        instances.append(Instance(c, shape, r, t, scale, scale * shape.extents, vis, slot + 1))
+    k = np.asarray(intrinsics, np.float64)
+    return Frame(depth, out.depth, out.mask, out.coord, color, k, tuple(instances))
