@@ -20,13 +20,22 @@ from compose_jax.data._constants import (
     resolve_intrinsics,
 )
 from compose_jax.data.augment import augment_sample, jitter_colour, occlude_mask
+from compose_jax.data.housecat import HouseCat6DDataset
+from compose_jax.data.nocs import NocsDataset
+from compose_jax.data.nocs_writer import export_camera25
 from compose_jax.data.pipeline import BatchIterator, collate
 from compose_jax.data.procedural import ProceduralDataset
 from compose_jax.data.safe_pickle import UnsafePickleError, safe_load, safe_loads
 from compose_jax.data.sample import crop_window, extract_points, make_sample, mask_bbox
 from compose_jax.data.shapes import make_shape, sample_model_points, shape_instance_id
+from compose_jax.data.shards import ShardDataset, write_shards
 
 __all__ = [
+    "HouseCat6DDataset",
+    "NocsDataset",
+    "ShardDataset",
+    "export_camera25",
+    "write_shards",
     "BATCH_KEYS",
     "CAMERA25_INTRINSICS",
     "CATEGORIES",

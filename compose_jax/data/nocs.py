@@ -70,7 +70,8 @@ class NocsDataset:
 
     Attributes:
       root: the data folder. source: "camera" | "real". split: "train" | "val" | "test".
-      masks: "gt" (label instances) or "mrcnn" (AG-Pose segmentation results, for testing).
+      masks: test-time masks of ``detections``: "mrcnn" (segmentation results) or "gt" (label
+        instances, score 1; HouseCat6D-style protocol). Training samples always use GT masks.
       use_composed: CAMERA depth from ``camera_full_depths/*_composed.png`` when present.
       mug_shift: "detect" (fix shifted mug models), "error" (raise) or "ignore".
       on_error: "raise", or "skip" a frame whose files are missing / broken (counted as skipped);
@@ -246,12 +247,36 @@ class NocsDataset:
         return samples, skipped
 
     def detections(self, index):
-        """AG-Pose-format Mask R-CNN results of frame ``index`` (the dict, validated)."""
+        """Test-time instance masks of frame ``index`` as an AG-Pose-format result dict.
+
+        ``masks="mrcnn"``: ``segmentation_results/{CAMERA25,REAL275}/results_<split>_<scene>_
+        <frame>.pkl`` in AG-Pose's format, or SPD's (``class_ids``, ``rois``, ``scores``,
+        ``masks``; converted). ``masks="gt"``: the label instances with score 1.
+        """
+        if self.masks == "gt":
+            fr = self.read_frame(index)
+            labels = fr["labels"]
+            ids = [int(i) for i in labels["instance_ids"]]
+            masks = np.stack([fr["mask"] == i for i in ids], -1) if ids else None
+            return {
+                "pred_class_ids": np.asarray(labels["class_ids"]),
+                "pred_bboxes": np.asarray(labels["bboxes"]),
+                "pred_scores": np.ones(len(ids), np.float32),
+                "pred_masks": masks if ids else np.zeros(tuple(self.image_size) + (0,), bool),
+            }
         split, scene, frame = self.frames[index].split("/")[-3:]
         folder = "CAMERA25" if self.source == "camera" else "REAL275"
         name = f"results_{split}_{scene}_{frame}.pkl"
         path = os.path.join(self.root, "segmentation_results", folder, name)
         result = safe_load(path)
+        if isinstance(result, dict) and "pred_class_ids" not in result and "rois" in result:
+            require_keys(result, ("class_ids", "rois", "scores", "masks"), path)
+            result = {
+                "pred_class_ids": result["class_ids"],
+                "pred_bboxes": result["rois"],
+                "pred_scores": result["scores"],
+                "pred_masks": result["masks"],
+            }
         require_keys(result, DETECTION_KEYS, path)
         n = len(result["pred_class_ids"])
         want = tuple(self.image_size) + (n,)
@@ -262,8 +287,9 @@ class NocsDataset:
         return result
 
     def detection_samples(self, index, epoch=0):
-        """Test inputs from the Mask R-CNN masks: (list of dicts with points, category, bbox,
-        score [, rgb, choose] or None for a skipped detection, the result dict)."""
+        """Test inputs from ``detections``: (a list with, per detection, a dict of points,
+        category, bbox, score [, rgb, choose] or None when skipped (<= 16 valid pixels), the
+        result dict)."""
         fr, result = self.read_frame(index), self.detections(index)
         rng = np.random.default_rng([int(self.seed), 4, int(index), int(epoch)])
         out = []

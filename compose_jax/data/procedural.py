@@ -22,7 +22,7 @@ from compose_jax.data.shapes import sample_model_points
 _SAMPLE_TAG = 7
 
 
-@functools.lru_cache(maxsize=1024)
+@functools.lru_cache(maxsize=8192)
 def cached_model_points(category, instance_id, num_points):
     """Canonical model points of a shape instance, memoised per process."""
     return sample_model_points(cached_shape(category, instance_id), num_points)

@@ -91,9 +91,10 @@ def render_scene(
     depth[plane_hit] = z_plane[plane_hit]
     if with_color:
         pts = dirs[plane_hit] * z_plane[plane_hit, None]
-        color[plane_hit] = _shade(
-            colour_fn(pts), np.broadcast_to(normal, pts.shape), dirs[plane_hit], light, ambient
-        )
+        # flat plane: one Lambert factor for all its pixels (normal turned towards the camera)
+        n_cam = normal if offset < 0 else -normal
+        lam = ambient + (1.0 - ambient) * max(float(n_cam @ light), 0.0)
+        color[plane_hit] = colour_fn(pts) * np.float32(lam)
         # background beyond the plane: a dim vertical gradient
         vv = np.broadcast_to(np.arange(h)[:, None], (h, w))
         color[~plane_hit] = (0.25 + 0.2 * vv[~plane_hit, None] / h) * np.array([0.8, 0.85, 1.0])

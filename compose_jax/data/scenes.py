@@ -37,7 +37,7 @@ class Frame(NamedTuple):
     instances: tuple
 
 
-@functools.lru_cache(maxsize=512)
+@functools.lru_cache(maxsize=2048)
 def cached_shape(category, instance_id):
     """``make_shape`` memoised per process (shapes repeat across frames)."""
     return make_shape(category, instance_id)
@@ -126,13 +126,16 @@ def _plane_colour_fn(rng, r_cw, cam_pos):
     freq = rng.uniform(4, 20)
     wood = rng.random() < 0.5
 
+    ax, az = r_cw[:, 0].astype(np.float32), r_cw[:, 2].astype(np.float32)
+
     def colour(points_cam):
-        world = points_cam @ r_cw + cam_pos
+        pts = points_cam.astype(np.float32)
+        wx, wz = pts @ ax + np.float32(cam_pos[0]), pts @ az + np.float32(cam_pos[2])
         if wood:
-            t = 0.5 + 0.5 * np.sin(freq * world[:, 0] + 2 * np.sin(3 * world[:, 2]))
+            t = 0.5 + 0.5 * np.sin(np.float32(freq) * wx + 2 * np.sin(3 * wz))
         else:
-            t = (np.floor(world[:, 0] * freq / 2) + np.floor(world[:, 2] * freq / 2)) % 2
-        return a + (b - a) * t[:, None]
+            t = (np.floor(wx * (freq / 2)) + np.floor(wz * (freq / 2))) % 2
+        return a.astype(np.float32) + (b - a).astype(np.float32) * t[:, None]
 
     return colour
 

@@ -74,9 +74,30 @@ def test_reader_matches_generator(camera_root, small_val):
             assert r["rgb"].shape == (32, 32, 3)
 
 
-def test_detections_and_occlusion(camera_root):
-    reader = _reader(camera_root)
+def test_detections_and_occlusion(tmp_path, camera_root):
+    reader = _reader(camera_root, masks="mrcnn")
+    gt_dets, _ = _reader(camera_root, masks="gt").detection_samples(0)
     dets, result = reader.detection_samples(0)
+    for g, d in zip(gt_dets, dets):  # the export's "predictions" are the GT masks
+        assert (g is None) == (d is None)
+        if d is not None:
+            np.testing.assert_array_equal(g["bbox"], d["bbox"])
+    # SPD-format results (class_ids, rois, scores, masks) are converted on load
+    root = tmp_path / "spd"
+    shutil.copytree(camera_root, root)
+    res_path = root / "segmentation_results" / "CAMERA25" / "results_val_00000_0000.pkl"
+    spd = {
+        "class_ids": result["pred_class_ids"],
+        "rois": result["pred_bboxes"],
+        "scores": result["pred_scores"],
+        "masks": result["pred_masks"],
+    }
+    res_path.write_bytes(pickle.dumps(spd))
+    conv = _reader(root, masks="mrcnn").detections(0)
+    np.testing.assert_array_equal(conv["pred_masks"], result["pred_masks"])
+    res_path.write_bytes(pickle.dumps({"class_ids": spd["class_ids"]}))
+    with pytest.raises(KeyError, match="results_val_00000_0000.pkl"):
+        _reader(root, masks="mrcnn").detections(0)
     assert result["image_path"] == "data/camera/val/00000/0000"
     assert len(dets) == len(result["pred_class_ids"])
     kept = [d for d in dets if d is not None]
