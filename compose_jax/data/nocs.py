@@ -254,16 +254,7 @@ class NocsDataset:
         ``masks``; converted). ``masks="gt"``: the label instances with score 1.
         """
         if self.masks == "gt":
-            fr = self.read_frame(index)
-            labels = fr["labels"]
-            ids = [int(i) for i in labels["instance_ids"]]
-            masks = np.stack([fr["mask"] == i for i in ids], -1) if ids else None
-            return {
-                "pred_class_ids": np.asarray(labels["class_ids"]),
-                "pred_bboxes": np.asarray(labels["bboxes"]),
-                "pred_scores": np.ones(len(ids), np.float32),
-                "pred_masks": masks if ids else np.zeros(tuple(self.image_size) + (0,), bool),
-            }
+            return self._gt_detections(index)
         split, scene, frame = self.frames[index].split("/")[-3:]
         folder = "CAMERA25" if self.source == "camera" else "REAL275"
         name = f"results_{split}_{scene}_{frame}.pkl"
@@ -285,6 +276,32 @@ class NocsDataset:
                 f"{path}: pred_masks: expected shape {want}, got {np.shape(result['pred_masks'])}"
             )
         return result
+
+    def _gt_detections(self, index):
+        """The label instances as a result dict (pred_* = gt_*, scores 1)."""
+        fr = self.read_frame(index)
+        labels, source = fr["labels"], fr["prefix"] + "_label.pkl"
+        ids = [int(i) for i in labels["instance_ids"]]
+        n = len(ids)
+        rts, unit = np.tile(np.eye(4), (n, 1, 1)), np.zeros((n, 3))
+        for j in range(n):
+            size = self._metric_size(labels, j, source)
+            rts[j, :3, :3] = np.linalg.norm(size) * np.asarray(labels["rotations"][j])
+            rts[j, :3, 3] = np.asarray(labels["translations"][j])
+            unit[j] = size / np.linalg.norm(size)
+        masks = np.stack([fr["mask"] == i for i in ids], -1) if ids else None
+        class_ids = np.asarray(labels["class_ids"]).astype(np.int64)
+        return {
+            "gt_class_ids": class_ids,
+            "gt_bboxes": np.asarray(labels["bboxes"]),
+            "gt_RTs": rts,
+            "gt_scales": unit,
+            "gt_handle_visibility": np.asarray(labels.get("handle_visibility", np.ones(n))),
+            "pred_class_ids": class_ids.copy(),
+            "pred_bboxes": np.asarray(labels["bboxes"]).copy(),
+            "pred_scores": np.ones(n, np.float32),
+            "pred_masks": masks if ids else np.zeros(tuple(self.image_size) + (0,), bool),
+        }
 
     def detection_samples(self, index, epoch=0):
         """Test inputs from ``detections``: (a list with, per detection, a dict of points,

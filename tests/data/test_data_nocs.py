@@ -76,8 +76,12 @@ def test_reader_matches_generator(camera_root, small_val):
 
 def test_detections_and_occlusion(tmp_path, camera_root):
     reader = _reader(camera_root, masks="mrcnn")
-    gt_dets, _ = _reader(camera_root, masks="gt").detection_samples(0)
+    gt_dets, gt_result = _reader(camera_root, masks="gt").detection_samples(0)
     dets, result = reader.detection_samples(0)
+    for key in ("gt_class_ids", "gt_bboxes", "gt_handle_visibility", "pred_masks"):
+        np.testing.assert_array_equal(gt_result[key], result[key], err_msg=key)
+    for key in ("gt_RTs", "gt_scales"):
+        np.testing.assert_allclose(gt_result[key], result[key], atol=1e-6, err_msg=key)
     for g, d in zip(gt_dets, dets):  # the export's "predictions" are the GT masks
         assert (g is None) == (d is None)
         if d is not None:
