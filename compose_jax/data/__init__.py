@@ -22,7 +22,7 @@ from compose_jax.data._constants import (
 from compose_jax.data.augment import augment_sample, jitter_colour, occlude_mask
 from compose_jax.data.housecat import HouseCat6DDataset
 from compose_jax.data.nocs import NocsDataset
-from compose_jax.data.nocs_writer import export_camera25
+from compose_jax.data.nocs_writer import export_camera25, export_nocs
 from compose_jax.data.pipeline import BatchIterator, collate
 from compose_jax.data.procedural import ProceduralDataset
 from compose_jax.data.safe_pickle import UnsafePickleError, safe_load, safe_loads
@@ -35,6 +35,7 @@ __all__ = [
     "NocsDataset",
     "ShardDataset",
     "export_camera25",
+    "export_nocs",
     "write_shards",
     "BATCH_KEYS",
     "CAMERA25_INTRINSICS",

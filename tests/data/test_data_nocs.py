@@ -7,8 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from compose_jax.data import nocs_io
+from compose_jax.data import ProceduralDataset, nocs_io
 from compose_jax.data.nocs import NocsDataset, observed_nocs
+from compose_jax.data.nocs_writer import export_nocs
 from compose_jax.data.safe_pickle import UnsafePickleError
 
 
@@ -193,3 +194,33 @@ def test_bad_files_give_clear_errors(tmp_path, camera_root):
 class _Evil:
     def __reduce__(self):
         return (os.getcwd, ())
+
+
+def test_real275_layout_round_trip(tmp_path, small):
+    ds = ProceduralDataset(split="test", intrinsics="real275", augment=False, **small)
+    prefixes = export_nocs(ds, str(tmp_path), 2, source="real", split="test", with_detections=True)
+    assert prefixes == ["test/scene_1/0000", "test/scene_1/0001"]
+    meta = (tmp_path / "real" / "test" / "scene_1" / "0000_meta.txt").read_text().split("\n")[0]
+    assert len(meta.split()) == 3
+    reader = NocsDataset(
+        str(tmp_path),
+        "real",
+        split="test",
+        num_points=64,
+        num_model_points=128,
+        crop_size=32,
+        image_size=(120, 160),
+        masks="mrcnn",
+    )
+    np.testing.assert_allclose(reader.k, ds.k)
+    for n in range(2):
+        got, gen = reader.load_item(n)[0], ds.load_item(n)[0]
+        assert len(got) == len(gen)
+        for g, r in zip(gen, got):
+            np.testing.assert_allclose(r["model_obs"], g["model_obs"], atol=1e-5)
+    dets, result = reader.detection_samples(1)
+    assert result["image_path"] == "data/real/test/scene_1/0001" and len(dets) == len(
+        result["pred_scores"]
+    )
+    with pytest.raises(ValueError, match="split"):
+        export_nocs(ds, str(tmp_path), 1, source="real", split="val")
