@@ -1,4 +1,4 @@
-"""Chamfer distance, dense or blockwise, with memory bounded in both passes."""
+"""Chamfer distance, dense or blockwise, with memory bounded in the forward and backward pass."""
 
 import jax
 import jax.numpy as jnp
@@ -21,46 +21,28 @@ def _auto_block(b: int, n: int, m: int) -> int:
     return block
 
 
-def _nearest_indices(x, y, x_mask, y_mask, block: int):
-    """Index of the nearest valid y for each x and of the nearest valid x for each y.
+def _nearest(a, b, b_mask, block: int):
+    """(B, P, 3), (B, Q, 3), (B, Q) bool -> (B, P) int32 index of the nearest valid b per a.
 
-    Runs a ``lax.map`` over blocks of ``block`` x points; each block builds one (B, block, M)
-    matrix by the |a|^2 + |b|^2 - 2ab expansion (a matmul), takes its row argmin and folds its
-    column minimum into a running (B, M) minimum. Peak memory is O(B * block * M).
+    A ``lax.scan`` over blocks of ``block`` rows of ``a``; each block builds one (B, block, Q)
+    matrix by the |a|^2 + |b|^2 - 2ab expansion (a matmul) and takes its argmin over the last,
+    contiguous axis (ties: lowest index). Peak memory is O(B * block * Q). Running it once per
+    direction measured faster on CPU than one scan taking the argmin over both axes.
     """
-    b, n, _ = x.shape
-    m = y.shape[1]
-    n_blocks = -(-n // block)
-    pad = n_blocks * block - n
-    big = jnp.asarray(jnp.inf, x.dtype)
-    xp = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
-    xm = jnp.pad(x_mask, ((0, 0), (0, pad)))
-    y_sq = jnp.sum(y * y, axis=-1)  # (B, M)
-    y_pen = jnp.where(y_mask, 0.0, big)  # invalid y is never nearest
-    xs = (
-        jnp.moveaxis(xp.reshape(b, n_blocks, block, 3), 1, 0),
-        jnp.moveaxis(xm.reshape(b, n_blocks, block), 1, 0),
-        jnp.arange(n_blocks, dtype=jnp.int32) * block,
-    )
+    bsz, p, _ = a.shape
+    n_blocks = -(-p // block)
+    ap = jnp.pad(a, ((0, 0), (0, n_blocks * block - p), (0, 0)))
+    blocks = jnp.moveaxis(ap.reshape(bsz, n_blocks, block, 3), 1, 0)
+    # b's squared norm, +inf for padding so that it is never the nearest.
+    b_sq = jnp.where(b_mask, jnp.sum(b * b, axis=-1), jnp.asarray(jnp.inf, a.dtype))
 
-    def one_block(carry, blk):
-        best, best_idx = carry
-        xb, mb, offset = blk
-        cross = jnp.einsum("bic,bjc->bij", xb, y, precision=lax.Precision.HIGHEST)
-        d = jnp.sum(xb * xb, axis=-1)[:, :, None] + y_sq[:, None, :] - 2.0 * cross
-        x_nn = jnp.argmin(d + y_pen[:, None, :], axis=2).astype(jnp.int32)
-        d_col = jnp.where(mb[:, :, None], d, big)
-        col_idx = jnp.argmin(d_col, axis=1).astype(jnp.int32)
-        col_min = jnp.take_along_axis(d_col, col_idx[:, None, :], axis=1)[:, 0]
-        better = col_min < best  # strict: earlier blocks win ties, like one global argmin
-        best = jnp.where(better, col_min, best)
-        best_idx = jnp.where(better, col_idx + offset, best_idx)
-        return (best, best_idx), x_nn
+    def one_block(_, ab):
+        cross = jnp.einsum("bic,bjc->bij", ab, b, precision=lax.Precision.HIGHEST)
+        d = jnp.sum(ab * ab, axis=-1)[:, :, None] + b_sq[:, None, :] - 2.0 * cross
+        return None, jnp.argmin(d, axis=2).astype(jnp.int32)
 
-    init = (jnp.full((b, m), big), jnp.zeros((b, m), jnp.int32))
-    (_, y_nn), x_nn = lax.scan(one_block, init, xs)
-    x_nn = jnp.moveaxis(x_nn, 0, 1).reshape(b, n_blocks * block)[:, :n]
-    return x_nn, y_nn
+    _, nn = lax.scan(one_block, None, blocks)
+    return jnp.moveaxis(nn, 0, 1).reshape(bsz, n_blocks * block)[:, :p]
 
 
 def _directed(src, dst, nn_idx, src_mask, dst_any, squared: bool):
@@ -102,8 +84,9 @@ def chamfer_distance(
       squared: static bool, squared (default) or plain Euclidean distances.
       x_mask: optional (B, N) bool, True for real points of x.
       y_mask: optional (B, M) bool, True for real points of y.
-      block_size: static int, x points per block; None picks the dense form when B*N*M <= 2**22
-        and otherwise the largest power of two keeping a block within 2**22 pairs.
+      block_size: static int, x points per block (the y -> x pass uses y blocks of as many
+        pairs); ``N`` is the dense form. None picks the dense form when B*N*M <= 2**22 and
+        otherwise the largest power of two keeping a block within 2**22 pairs.
 
     Returns:
       Chamfer(distance, x_to_y, y_to_x), each (B,). A direction whose source or target has no
@@ -119,7 +102,10 @@ def chamfer_distance(
         _auto_block(b, n, m) if block_size is None else check_positive_int("block_size", block_size)
     )
     block = min(block, n)
-    x_nn, y_nn = _nearest_indices(lax.stop_gradient(x), lax.stop_gradient(y), x_mask, y_mask, block)
+    xs, ys = lax.stop_gradient(x), lax.stop_gradient(y)
+    x_nn = _nearest(xs, ys, y_mask, block)
+    # The y -> x pass uses blocks of y holding as many pairs as one x block.
+    y_nn = _nearest(ys, xs, x_mask, m if block == n else max(1, min(m, block * m // n)))
     x_any, y_any = jnp.any(x_mask, axis=1), jnp.any(y_mask, axis=1)
     x_to_y = _directed(x, y, x_nn, x_mask, y_any, squared)
     y_to_x = _directed(y, x, y_nn, y_mask, x_any, squared)
