@@ -26,7 +26,7 @@ def model_id(category, instance_id):
     return f"proc_{int(category)}_{int(instance_id):06d}"
 
 
-def _labels(frame, handle_vis):
+def _labels(frame):
     insts = [i for i in frame.instances if np.any(frame.mask == i.mask_id)]
     n = len(insts)
     sizes = np.array([i.size / i.scale for i in insts]).reshape(n, 3)
@@ -60,7 +60,7 @@ def write_nocs_frame(frame, root, split, scene, index, *, source="camera"):
         raise ValueError("frame: expected a frame rendered with colour (frame.color is None)")
     scene_dir = _scene_name(source, scene)
     prefix = os.path.join(root, source, split, scene_dir, f"{index:04d}")
-    insts, labels = _labels(frame, None)
+    insts, labels = _labels(frame)
     write_png(prefix + "_color.png", frame.color)
     depth_mm = np.round(frame.depth * 1000).astype(np.uint16)
     if source == "camera":  # raw 3-channel depth + the composed uint16 depth the peers train on

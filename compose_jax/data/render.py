@@ -169,12 +169,15 @@ def corrupt_depth(depth, rng, *, noise_m=0.001, quad_noise=0.0015, dropout=0.01,
     Returns:
       (H, W) float32 corrupted depth (0 = missing).
     """
+    depth = np.asarray(depth, np.float32)
     valid = depth > 0
-    sigma = noise_m + quad_noise * depth.astype(np.float64) ** 2
-    noisy = depth + rng.standard_normal(depth.shape) * sigma
-    noisy = np.round(noisy * 1000.0) / 1000.0
-    gy = np.abs(np.diff(depth, axis=0, prepend=depth[:1]))
-    gx = np.abs(np.diff(depth, axis=1, prepend=depth[:, :1]))
-    edges = (np.maximum(gx, gy) > 0.02) & (rng.random(depth.shape) < edge_drop)
-    drop = rng.random(depth.shape) < dropout
+    noise = rng.standard_normal(depth.shape, dtype=np.float32)
+    noisy = depth + noise * (np.float32(noise_m) + np.float32(quad_noise) * depth * depth)
+    noisy = np.round(noisy * np.float32(1000.0)) / np.float32(1000.0)
+    grad = np.zeros_like(depth)
+    np.maximum(np.abs(depth[1:] - depth[:-1]), grad[1:], out=grad[1:])
+    np.maximum(np.abs(depth[:, 1:] - depth[:, :-1]), grad[:, 1:], out=grad[:, 1:])
+    u = rng.random((2,) + depth.shape, dtype=np.float32)
+    edges = (grad > 0.02) & (u[0] < edge_drop)
+    drop = u[1] < dropout
     return np.where(valid & ~edges & ~drop & (noisy > 0), noisy, 0.0).astype(np.float32)
