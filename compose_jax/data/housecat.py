@@ -22,6 +22,7 @@ import trimesh
 from compose_jax.data import nocs_io
 from compose_jax.data._constants import HOUSECAT_CATEGORIES, HOUSECAT_IMAGE_SIZE
 from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.safe_pickle import require_keys, safe_load
 from compose_jax.data.sample import extract_points, make_sample
 from compose_jax.data.shapes import farthest_point_sampling
@@ -57,7 +58,10 @@ def mesh_model_points(path, num_points):
 
 @dataclasses.dataclass
 class HouseCat6DDataset:
-    """Per-instance samples of HouseCat6D frames with GT masks (AG-Pose's protocol)."""
+    """Per-instance samples of HouseCat6D frames with GT masks (AG-Pose's protocol).
+
+    ``fill_holes`` fills missing depth before masking (``depth_fill``), off by default.
+    """
 
     root: str
     split: str = "train"
@@ -70,6 +74,7 @@ class HouseCat6DDataset:
     seed: int = 0
     image_size: tuple = HOUSECAT_IMAGE_SIZE
     on_error: str | None = None
+    fill_holes: bool = False
 
     def __post_init__(self):
         if self.split not in _PATTERNS:
@@ -108,15 +113,16 @@ class HouseCat6DDataset:
                     f"{label_path}: {key}: expected shape {shape}, got {np.shape(labels[key])}"
                 )
         meta = nocs_io.read_meta(os.path.join(scene, "meta.txt"))
+        depth = nocs_io.read_depth(os.path.join(scene, "depth", f"{name}.png"), self.image_size)
+        if self.fill_holes:
+            depth = fill_depth_holes(depth)
         return {
             "scene": scene,
             "labels": labels,
             "meta": meta,
             "label_path": label_path,
             "k": read_intrinsics(os.path.join(scene, "intrinsics.txt")),
-            "depth": nocs_io.read_depth(
-                os.path.join(scene, "depth", f"{name}.png"), self.image_size
-            ),
+            "depth": depth,
             "mask": nocs_io.read_mask(
                 os.path.join(scene, "instance", f"{name}.png"), self.image_size
             ),

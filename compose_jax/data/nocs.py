@@ -18,6 +18,7 @@ import numpy as np
 from compose_jax.data import nocs_io
 from compose_jax.data._constants import MUG_ID, NOCS_IMAGE_SIZE, resolve_intrinsics
 from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.model_check import check_model_points, mug_shift_x
 from compose_jax.data.safe_pickle import require_keys, safe_load
 from compose_jax.data.sample import backproject, extract_points, make_sample
@@ -77,6 +78,8 @@ class NocsDataset:
       on_error: "raise", or "skip" a frame whose files are missing / broken (counted as skipped);
         defaults to "skip" for train and "raise" otherwise.
       image_size: (H, W) of the files (640x480 for NOCS; smaller for procedural exports).
+      fill_holes: fill missing depth before masking (``depth_fill``; AG-Pose / DPDN do this on
+        NOCS frames, about 0.1 s per 640x480 frame here); off by default.
     """
 
     root: str
@@ -94,6 +97,7 @@ class NocsDataset:
     mug_shift: str = "detect"
     on_error: str | None = None
     image_size: tuple = NOCS_IMAGE_SIZE
+    fill_holes: bool = False
 
     def __post_init__(self):
         if self.source not in ("camera", "real"):
@@ -148,6 +152,8 @@ class NocsDataset:
         if "scales" not in labels and "sizes" not in labels:
             raise KeyError(f"{base}_label.pkl: expected 'scales' and 'sizes' (or test 'sizes')")
         depth = nocs_io.read_depth(self._depth_path(prefix), self.image_size)
+        if self.fill_holes:
+            depth = fill_depth_holes(depth)
         mask = nocs_io.read_mask(base + "_mask.png", self.image_size)
         color = nocs_io.read_color(base + "_color.png", self.image_size) if self.with_rgb else None
         return {"prefix": prefix, "depth": depth, "mask": mask, "color": color, "labels": labels}

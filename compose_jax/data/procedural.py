@@ -15,6 +15,7 @@ import numpy as np
 
 from compose_jax.data._constants import SPLITS, resolve_intrinsics
 from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.sample import extract_points, make_sample
 from compose_jax.data.scenes import cached_shape, make_scene
 from compose_jax.data.shapes import sample_model_points
@@ -52,6 +53,7 @@ class ProceduralDataset:
       crop_size: RGB crop side (contract: 224); used when with_rgb.
       augment: training augmentation (defaults to split == "train").
       occlusion: OccAug fraction (0 = off; the paper's test setting is 0.25).
+      fill_holes: fill missing depth before masking (``depth_fill``), as for NOCS frames.
     """
 
     split: str = "train"
@@ -69,6 +71,7 @@ class ProceduralDataset:
     augment: bool | None = None
     occlusion: float = 0.0
     depth_noise: bool = True
+    fill_holes: bool = False
 
     def __post_init__(self):
         split_id_of(self.split)
@@ -115,12 +118,13 @@ class ProceduralDataset:
         )
         augment = (self.split == "train") if self.augment is None else self.augment
         samples, skipped = [], 0
+        depth = fill_depth_holes(frame.depth) if self.fill_holes else frame.depth
         for inst in frame.instances:
             mask = frame.mask == inst.mask_id
             if self.occlusion > 0:
                 mask = occlude_mask(mask, rng, fraction=self.occlusion)
             ext = extract_points(
-                frame.depth,
+                depth,
                 mask,
                 frame.intrinsics,
                 rng,

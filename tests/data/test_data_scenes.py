@@ -125,3 +125,21 @@ def test_skipped_instances_are_counted(small):
     occluded = dataclasses.replace(ds, occlusion=0.995)
     samples, skipped = occluded.load_item(0)
     assert samples == [] and skipped == len(ds.frame(0).instances)
+
+
+def test_depth_hole_filling():
+    from compose_jax.data.depth_fill import fill_depth_holes
+
+    yy, xx = np.mgrid[0:40, 0:50]
+    clean = (0.8 + 0.002 * xx + 0.001 * yy).astype(np.float32)  # a smooth slanted surface
+    holes = np.random.default_rng(0).random(clean.shape) < 0.1
+    holes[18:21, 20:23] = True
+    depth = np.where(holes, 0, clean).astype(np.float32)
+    filled = fill_depth_holes(depth)
+    np.testing.assert_array_equal(filled[~holes], clean[~holes])  # valid pixels untouched
+    inner = holes.copy()
+    inner[:3], inner[-3:], inner[:, :3], inner[:, -3:] = False, False, False, False
+    assert np.all(filled[inner] > 0)
+    assert np.abs(filled[inner] - clean[inner]).max() < 0.01
+    with pytest.raises(ValueError, match="depth"):
+        fill_depth_holes(depth[None])
