@@ -57,7 +57,7 @@ class BatchIterator:
         *,
         seed=0,
         num_workers=0,
-        prefetch=4,
+        prefetch=8,
         shuffle=True,
         num_epochs=None,
         mp_context="forkserver",
