@@ -52,6 +52,12 @@ def shard_batch(batch, mesh):
             f"batch: global batch {global_batch} ({local} per process x {jax.process_count()} "
             f"processes) is not divisible by the {mesh.size} devices of the mesh"
         )
+    n_local = len(mesh.local_devices)
+    if local % n_local:
+        raise ValueError(
+            f"batch: the per-process batch {local} is not divisible by this process's "
+            f"{n_local} devices of the mesh"
+        )
     sharding = batch_sharding(mesh)
     if jax.process_count() == 1:
         return {k: jax.device_put(np.asarray(v), sharding) for k, v in batch.items()}

@@ -338,7 +338,16 @@ class NocsDataset:
 
 
 def observed_nocs(depth, mask, intrinsics, rotation, translation, scale):
-    """Canonical coordinates of all masked depth pixels: Rᵀ(p − t)/s, (P, 3) float64."""
+    """Canonical coordinates of all masked depth pixels: Rᵀ(p − t)/s.
+
+    Args:
+      depth: (H, W) float32 metres, 0 = missing.
+      mask: (H, W) bool instance mask.
+      intrinsics: (4,) float fx, fy, cx, cy.
+      rotation: (3, 3) float; translation: (3,) float metres; scale: float bbox diagonal.
+    Returns:
+      (P, 3) float64 canonical (NOCS - 0.5) coordinates of the P valid pixels.
+    """
     rows, cols = np.nonzero(mask & (depth > 0))
     pts = backproject(depth, rows, cols, intrinsics)
     return (pts - translation) @ rotation / scale

@@ -79,6 +79,12 @@ class ProceduralDataset:
             raise ValueError(f"num_frames: expected > 0 or None, got {self.num_frames}")
         if len(self.image_size) != 2 or min(self.image_size) < 16:
             raise ValueError(f"image_size: expected (H, W) >= 16, got {self.image_size}")
+        for name in ("num_points", "num_model_points", "crop_size"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.occlusion < 1.0:
+            raise ValueError(f"occlusion: expected a fraction in [0, 1), got {self.occlusion}")
+        resolve_intrinsics(self.intrinsics, self.image_size)
 
     @property
     def num_items(self):

@@ -46,7 +46,13 @@ def backproject(depth, rows, cols, intrinsics):
 
 
 def rgb_crop(color, window, crop_size):
-    """Resize an RGB window bilinearly to (S, S, 3) float32, ImageNet-normalised."""
+    """Resize an RGB window bilinearly to (S, S, 3) float32, ImageNet-normalised.
+
+    Args:
+      color: (H, W, 3) uint8 RGB image.
+      window: (4,) int [y1, x1, y2, x2] inside the image.
+      crop_size: output side S.
+    """
     y1, x1, y2, x2 = window
     img = Image.fromarray(np.ascontiguousarray(color[y1:y2, x1:x2]))
     img = img.resize((crop_size, crop_size), Image.BILINEAR)
@@ -69,6 +75,10 @@ def extract_points(depth, inst_mask, intrinsics, rng, *, num_points, crop_size=N
       float32 and choose (num_points,) int32; None when the instance has <= MIN_VALID_PIXELS
       valid pixels.
     """
+    if num_points <= 0:
+        raise ValueError(f"num_points: expected > 0, got {num_points}")
+    if depth.ndim != 2:
+        raise ValueError(f"depth: expected (H, W), got shape {depth.shape}")
     if depth.shape != inst_mask.shape:
         raise ValueError(
             f"inst_mask: expected shape {depth.shape} like depth, got {inst_mask.shape}"

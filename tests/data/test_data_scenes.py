@@ -143,3 +143,19 @@ def test_depth_hole_filling():
     assert np.abs(filled[inner] - clean[inner]).max() < 0.01
     with pytest.raises(ValueError, match="depth"):
         fill_depth_holes(depth[None])
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(split="dev"), "split"),
+        (dict(num_points=0), "num_points"),
+        (dict(occlusion=1.0), "occlusion"),
+        (dict(intrinsics="kinect"), "intrinsics"),
+        (dict(image_size=(8, 8)), "image_size"),
+        (dict(num_frames=0), "num_frames"),
+    ],
+)
+def test_dataset_rejects_bad_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ProceduralDataset(**kwargs)
