@@ -21,6 +21,7 @@ from compose_jax.data._constants import (
 )
 from compose_jax.data.augment import augment_sample, jitter_colour, occlude_mask
 from compose_jax.data.housecat import HouseCat6DDataset
+from compose_jax.data.mixture import MixtureDataset
 from compose_jax.data.nocs import NocsDataset
 from compose_jax.data.nocs_writer import export_camera25, export_nocs
 from compose_jax.data.pipeline import BatchIterator, collate
@@ -32,6 +33,7 @@ from compose_jax.data.shards import ShardDataset, write_shards
 
 __all__ = [
     "HouseCat6DDataset",
+    "MixtureDataset",
     "NocsDataset",
     "ShardDataset",
     "export_camera25",

@@ -98,3 +98,23 @@ def test_sharding_over_fake_devices(train_ds):
         shard_batch(bad, mesh)
     with pytest.raises(ValueError, match="num_devices"):
         make_mesh(5)
+
+
+def test_mixture_ratio_and_determinism(tmp_path, small):
+    from compose_jax.data import MixtureDataset
+
+    a = ProceduralDataset(split="val", num_frames=4, **small)
+    b = ProceduralDataset(split="test", num_frames=2, **small)
+    mix = MixtureDataset([a, b], [3, 1], seed=0)
+    picks = [mix.pick(i)[0] for i in range(400)]
+    assert 0.68 < picks.count(0) / 400 < 0.82
+    src, item, epoch = mix.pick(7)
+    assert epoch == 7 // (a, b)[src].num_items
+    want = (a, b)[src].load_item(item, epoch)[0]
+    got = mix.load_item(7)[0]
+    for w, g in zip(want, got):
+        _equal(w, g)
+    with pytest.raises(ValueError, match="weights"):
+        MixtureDataset([a, b], [1])
+    with pytest.raises(ValueError, match="finite"):
+        MixtureDataset([ProceduralDataset(**small)], [1])

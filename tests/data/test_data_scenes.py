@@ -159,3 +159,27 @@ def test_depth_hole_filling():
 def test_dataset_rejects_bad_settings(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ProceduralDataset(**kwargs)
+
+
+def test_golden_layout(small):
+    """Regression guard: numpy-only draws of frame 0 (val, seed 0) must not change silently.
+
+    Depends only on numpy's PCG64 + SeedSequence (stable across machines and versions); a
+    deliberate change of the generator must update these numbers and say so in the commit.
+    """
+    frame = ProceduralDataset(split="val", **small).frame(0)
+    cats = [i.category for i in frame.instances]
+    ids = [i.shape.instance_id for i in frame.instances]
+    t = np.array([i.translation for i in frame.instances])
+    assert cats == GOLDEN["cats"] and ids == GOLDEN["ids"]
+    np.testing.assert_allclose(t, GOLDEN["t"], atol=1e-6)
+    np.testing.assert_allclose([i.scale for i in frame.instances], GOLDEN["scale"], atol=1e-6)
+
+
+GOLDEN = {
+    "cats": [5, 5, 3],
+    "ids": [308, 808, 228],
+    "t": [[-0.1752777, -0.1327776, 1.0891477], [0.0904705, 0.2441429, 0.7537123],
+          [0.1310519, -0.0183484, 0.9281693]],
+    "scale": [0.1141031, 0.126548, 0.1809031],
+}  # fmt: skip
