@@ -149,8 +149,15 @@ class NocsDataset:
                 raise ValueError(
                     f"{base}_label.pkl: {key}: expected shape {shape}, got {np.shape(labels[key])}"
                 )
-        if "scales" not in labels and "sizes" not in labels:
-            raise KeyError(f"{base}_label.pkl: expected 'scales' and 'sizes' (or test 'sizes')")
+        if "sizes" not in labels or ("scales" not in labels and "poses" not in labels):
+            raise KeyError(
+                f"{base}_label.pkl: expected 'sizes' with 'scales' (train) or 'poses' (test), "
+                f"has {sorted(labels)}"
+            )
+        if np.shape(labels["sizes"]) != (n, 3):
+            raise ValueError(
+                f"{base}_label.pkl: sizes: expected shape {(n, 3)}, got {np.shape(labels['sizes'])}"
+            )
         depth = nocs_io.read_depth(self._depth_path(prefix), self.image_size)
         if self.fill_holes:
             depth = fill_depth_holes(depth)

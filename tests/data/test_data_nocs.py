@@ -224,3 +224,21 @@ def test_real275_layout_round_trip(tmp_path, small):
     )
     with pytest.raises(ValueError, match="split"):
         export_nocs(ds, str(tmp_path), 1, source="real", split="val")
+
+
+def test_test_style_labels_without_scales(tmp_path, camera_root):
+    root = tmp_path / "testlabels"
+    shutil.copytree(camera_root, root)
+    for path in (root / "camera" / "val").glob("*/*_label.pkl"):
+        labels = pickle.loads(path.read_bytes())
+        del labels["scales"]  # SPD/DPDN test labels: metric size from the sRT poses
+        path.write_bytes(pickle.dumps(labels))
+    want = [s["size"] for n in range(6) for s in _reader(camera_root).load_item(n)[0]]
+    got = [s["size"] for n in range(6) for s in _reader(root).load_item(n)[0]]
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    labels = pickle.loads(path.read_bytes())
+    del labels["poses"]
+    path.write_bytes(pickle.dumps(labels))
+    with pytest.raises(KeyError, match="expected 'sizes' with 'scales'"):
+        for n in range(6):
+            _reader(root).load_item(n)
