@@ -62,11 +62,34 @@ def _random_colour(rng, n=1):
     return _hsv_to_rgb(hsv)
 
 
+# Per-category HSV ranges (hue, saturation, value) used with probability _PALETTE_P, so colour is
+# informative about the category without giving it away: bottles glass green / brown / blue,
+# bowls white / pastel, cameras black / silver, cans bright, laptops grey, mugs ceramic.
+_PALETTES = (
+    ((0.05, 0.6), (0.3, 0.8), (0.2, 0.7)),
+    ((0.0, 1.0), (0.0, 0.25), (0.75, 0.98)),
+    ((0.0, 1.0), (0.0, 0.12), (0.08, 0.75)),
+    ((0.0, 1.0), (0.6, 1.0), (0.6, 1.0)),
+    ((0.0, 1.0), (0.0, 0.08), (0.15, 0.8)),
+    ((0.0, 1.0), (0.0, 0.5), (0.55, 0.98)),
+)
+_PALETTE_P = 0.65
+
+
+def _category_colour(rng, category, n):
+    if rng.random() >= _PALETTE_P:
+        return _random_colour(rng, n)
+    (h0, h1), (s0, s1), (v0, v1) = _PALETTES[category]
+    hsv = np.stack([rng.uniform(h0, h1, n), rng.uniform(s0, s1, n), rng.uniform(v0, v1, n)], -1)
+    return _hsv_to_rgb(hsv)
+
+
 def _face_albedo(shape, rng):
-    """Per-face albedo: base colour, optional bands / checker texture, distinct part colour."""
+    """Per-face albedo: base colour (category palette or random), optional bands / checker
+    texture, distinct part colour."""
     mesh = shape.mesh
     centre = mesh.triangles_center
-    base, second = _random_colour(rng, 2)
+    base, second = _category_colour(rng, shape.category, 2)
     kind = rng.integers(3)
     freq = rng.uniform(6, 24)
     if kind == 0:
@@ -78,7 +101,7 @@ def _face_albedo(shape, rng):
         pattern = np.zeros(len(centre), bool)
     albedo = np.where(pattern[:, None], second, base)
     if rng.random() < 0.7:
-        albedo[shape.part_ids == 1] = _random_colour(rng)[0]
+        albedo[shape.part_ids == 1] = _category_colour(rng, shape.category, 1)[0]
     return albedo.astype(np.float32)
 
 

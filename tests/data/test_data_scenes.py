@@ -183,3 +183,27 @@ GOLDEN = {
           [0.1310519, -0.0183484, 0.9281693]],
     "scale": [0.1141031, 0.126548, 0.1809031],
 }  # fmt: skip
+
+
+def test_colours_informative_not_trivial():
+    import colorsys
+
+    from compose_jax.data import make_shape
+    from compose_jax.data.scenes import _face_albedo, _hsv_to_rgb
+
+    hsv = np.random.default_rng(0).random((40, 3))
+    np.testing.assert_allclose(_hsv_to_rgb(hsv), [colorsys.hsv_to_rgb(*x) for x in hsv], atol=1e-12)
+
+    def saturation(category):
+        rng = np.random.default_rng(category)
+        sats = []
+        for k in range(40):
+            rgb = _face_albedo(make_shape(category, 10 * k), rng)
+            sats.append(
+                np.mean([colorsys.rgb_to_hsv(*c)[1] for c in rgb[:: max(1, len(rgb) // 20)]])
+            )
+        return np.array(sats)
+
+    laptop, can = saturation(4), saturation(3)
+    assert np.median(laptop) < 0.3 < np.median(can)  # palettes make colour informative
+    assert laptop.max() > 0.4  # but not a giveaway: some laptops get random colours
