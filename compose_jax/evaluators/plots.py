@@ -69,12 +69,26 @@ def _draw_box(ax, corners, color, intrinsics=None, label=None):
             ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=color, lw=1.2, **kw)
 
 
-def _scatter3d(ax, pts, color, title):
+def _scatter3d(ax, pts, color, title, context=None):
     pts = np.asarray(pts)
-    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=1.5, c=color, depthshade=False)
+    if context is not None:
+        ctx = np.asarray(context)
+        ax.scatter(ctx[:, 0], ctx[:, 1], ctx[:, 2], s=0.5, c="0.8", depthshade=False)
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=2.0, c=color, depthshade=False)
     ax.set_title(title, fontsize=9)
     ax.set_xticks([]), ax.set_yticks([]), ax.set_zticks([])
-    ax.view_init(elev=-70, azim=-90)  # roughly the camera's view (x right, y down, z forward)
+    ax.set_aspect("equal")
+    ax.view_init(elev=-60, azim=-90)  # roughly the camera's view (x right, y down, z forward)
+
+
+def _zoom_to(ax, uv, image_shape, margin=0.6):
+    h, w = image_shape[:2]
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    pad = (hi - lo) * margin + 10
+    x0, y0 = np.maximum(lo - pad, 0)
+    x1, y1 = np.minimum(hi + pad, [w, h])
+    ax.set_xlim(x0, max(x1, x0 + 1))
+    ax.set_ylim(max(y1, y0 + 1), y0)
 
 
 def plot_example_sheet(examples: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> str:
@@ -98,7 +112,13 @@ def plot_example_sheet(examples: Sequence[Mapping[str, Any]], path: str | os.Pat
             if key not in ex:
                 raise ValueError(f"example {r} lacks {key!r}; has {sorted(ex)}")
             ax = fig.add_subplot(len(examples), 5, r * 5 + c + 1, projection="3d")
-            _scatter3d(ax, ex[key], color, f"{ex.get('title', '')} {title}".strip())
+            _scatter3d(
+                ax,
+                ex[key],
+                color,
+                f"{ex.get('title', '')} {title}".strip(),
+                context=None if key == "points" else ex["points"],
+            )
         pred = box_corners(ex["pred_rotation"], ex["pred_translation"], ex["pred_size"])
         gt = (box_corners(ex["gt_rotation"], ex["gt_translation"], ex["gt_size"])
               if "gt_rotation" in ex else None)  # fmt: skip
@@ -117,6 +137,9 @@ def plot_example_sheet(examples: Sequence[Mapping[str, Any]], path: str | os.Pat
         if gt is not None:
             _draw_box(ax, gt, "tab:green", k, "GT")
         _draw_box(ax, pred, "tab:red", k, "pred")
+        if k is not None:  # keep the view on the object, inside the image
+            near = project(np.concatenate([ex["points"], gt if gt is not None else pred]), k)
+            _zoom_to(ax, near, rgb.shape)
         ax.set_title("boxes (red pred, green GT)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

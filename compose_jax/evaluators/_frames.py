@@ -1,0 +1,129 @@
+"""Test frames for checkpoint evaluation: GT rows in the result-pickle format plus network inputs.
+
+Two sources:
+- the procedural test split (compose_jax.data.ProceduralDataset): GT masks are the detections
+  (score 1, like AG-Pose's HouseCat6D protocol), so every visible instance with more than 16 valid
+  pixels gets a prediction and the others count as misses;
+- CAMERA25 / REAL275 (compose_jax.data.nocs.NocsDataset, masks="mrcnn"): the AG-Pose Mask R-CNN
+  results give the detections, classes and scores, and their pickles carry the GT.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from compose_jax.data import ProceduralDataset, mask_bbox
+
+
+class Frame(NamedTuple):
+    """One test image.
+
+    name: result pickle file name. gt: the gt_* keys of the pickle format (1-based ids).
+    inputs: per detection a dict with points (N, 3) float32, category () int32, bbox (4,),
+      score () float32, optional rgb / choose, and for GT-mask sources gt_index (into gt rows),
+      model_obs (M, 3) and scale () for the completion metrics.
+    color: None or a function returning the (H, W, 3) uint8 image. intrinsics: (3, 3).
+    """
+
+    name: str
+    gt: dict[str, np.ndarray]
+    inputs: list[dict[str, Any]]
+    color: Callable[[], np.ndarray] | None
+    intrinsics: np.ndarray
+
+
+def sim_rt(rotation: np.ndarray, translation: np.ndarray, scale: float) -> np.ndarray:
+    """(4, 4) float64 [scale R | t; 0 0 0 1]."""
+    out = np.eye(4)
+    out[:3, :3] = float(scale) * np.asarray(rotation, np.float64)
+    out[:3, 3] = np.asarray(translation, np.float64)
+    return out
+
+
+def _k_matrix(fx, fy, cx, cy) -> np.ndarray:
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def procedural_frames(ds: ProceduralDataset, num_frames: int) -> Iterator[Frame]:
+    """Frames 0..num_frames-1 of a procedural split (augmentation off)."""
+    for index in range(num_frames):
+        frame = ds.frame(index)
+        samples, _ = ds.load_item(index)
+        insts = frame.instances
+        gt = {
+            "gt_class_ids": np.array([i.category + 1 for i in insts], np.int32),
+            "gt_RTs": np.array([sim_rt(i.rotation, i.translation, i.scale) for i in insts]).reshape(-1, 4, 4),
+            "gt_scales": np.array([np.asarray(i.size) / i.scale for i in insts]).reshape(-1, 3),
+            "gt_handle_visibility": np.array([int(i.handle_visible) for i in insts], np.int32),
+            "gt_bboxes": np.array([_bbox_or_zero(frame.mask == i.mask_id) for i in insts]).reshape(-1, 4),
+        }  # fmt: skip
+        inputs = []
+        for s in samples:
+            j = _instance_of(s, insts)
+            inputs.append(dict(s, score=np.float32(1.0), gt_index=j))
+        yield Frame(
+            name=f"results_{ds.split}_{index:04d}.pkl", gt=gt, inputs=inputs,
+            color=(lambda index=index: ds.frame(index, with_color=True).color),
+            intrinsics=_k_matrix(*frame.intrinsics),
+        )  # fmt: skip
+
+
+def _bbox_or_zero(mask: np.ndarray) -> np.ndarray:
+    box = mask_bbox(mask)
+    return np.zeros(4, np.int32) if box is None else box
+
+
+def _instance_of(sample: dict, instances) -> int:
+    for j, inst in enumerate(instances):
+        if inst.category == int(sample["category"]) and np.array_equal(
+            np.asarray(inst.translation, np.float32), sample["translation"]
+        ):
+            return j
+    raise ValueError("sample does not correspond to any instance of its frame")
+
+
+def nocs_detection_frames(ds, num_frames: int | None = None) -> Iterator[Frame]:
+    """Frames of a NocsDataset with its Mask R-CNN detections (masks="mrcnn")."""
+    n = ds.num_items if num_frames is None else min(num_frames, ds.num_items)
+    for index in range(n):
+        dets, result = ds.detection_samples(index)
+        num_gt = len(result["gt_class_ids"])
+        gt = {
+            "gt_class_ids": np.asarray(result["gt_class_ids"], np.int32),
+            "gt_RTs": np.asarray(result["gt_RTs"], np.float64).reshape(-1, 4, 4),
+            "gt_scales": np.asarray(result["gt_scales"], np.float64).reshape(-1, 3),
+            "gt_handle_visibility": np.asarray(result.get("gt_handle_visibility", np.ones(num_gt)), np.int32),
+            "gt_bboxes": np.asarray(result.get("gt_bboxes", np.zeros((num_gt, 4)))).reshape(-1, 4),
+        }  # fmt: skip
+        inputs = []
+        for j, ext in enumerate(dets):
+            if ext is None:  # <= 16 valid pixels: no prediction (a miss), as AG-Pose
+                continue
+            inputs.append(dict(ext, bbox=np.asarray(result["pred_bboxes"][j])))
+        split, scene, image = ds.frames[index].split("/")[-3:]
+        yield Frame(f"results_{split}_{scene}_{image}.pkl", gt, inputs, None, _k_matrix(*ds.k))
+
+
+def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int) -> Iterator[Frame]:
+    """The test frames of `data_cfg.dataset` with OccAug fraction `occlusion`."""
+    common = dict(num_points=model_cfg.num_points, crop_size=model_cfg.image_size,
+                  with_rgb=model_cfg.use_rgb, occlusion=float(occlusion), augment=False,
+                  seed=int(data_cfg.seed))  # fmt: skip
+    if data_cfg.dataset == "procedural":
+        ds = ProceduralDataset(split="test", num_frames=num_frames, intrinsics=data_cfg.intrinsics,
+                               max_objects=data_cfg.max_objects, **common)  # fmt: skip
+        return procedural_frames(ds, num_frames)
+    if data_cfg.dataset in ("camera25", "real275"):
+        from compose_jax.data.nocs import NocsDataset
+
+        source = "camera" if data_cfg.dataset == "camera25" else "real"
+        split = "val" if source == "camera" else "test"
+        ds = NocsDataset(root=data_cfg.root, source=source, split=split, masks="mrcnn", **common)
+        return nocs_detection_frames(ds, num_frames)
+    raise ValueError(
+        f"config.data.dataset={data_cfg.dataset!r}: checkpoint evaluation supports procedural, "
+        "camera25 and real275 (score other tools' pickles with --results)"
+    )

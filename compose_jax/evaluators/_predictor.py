@@ -1,0 +1,59 @@
+"""Batched, jitted inference of a trained ComPose model on lists of per-instance inputs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+
+OUTPUT_KEYS = ("c_kpt", "p_kpt", "p_com", "rotation", "translation", "scale", "size")
+
+
+class Predictor:
+    """Runs `model` (eval mode) on padded batches of a fixed size, so it compiles once.
+
+    Args:
+      model: a ComPose nnx.Module (from `compose_jax.train.load_model`).
+      use_rgb: whether the model takes `rgb` / `choose`.
+      batch_size: the padded batch size.
+    """
+
+    def __init__(self, model: Any, *, use_rgb: bool, batch_size: int = 8):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        model.eval()
+        self.graphdef, self.state = nnx.split(model)
+        self.use_rgb, self.batch_size = bool(use_rgb), int(batch_size)
+        graphdef = self.graphdef
+
+        def forward(state, points, category, rgb, choose):
+            out = nnx.merge(graphdef, state, copy=True)(points, category, rgb=rgb, choose=choose)
+            return {k: getattr(out, k) for k in OUTPUT_KEYS}
+
+        self.forward = jax.jit(forward)
+
+    def arrays(self, inputs: Sequence[dict[str, Any]]) -> tuple:
+        """(points (B, N, 3) f32, category (B,) i32, rgb or None, choose or None) of `inputs`."""
+        points = np.stack([np.asarray(x["points"], np.float32) for x in inputs])
+        category = np.array([int(x["category"]) for x in inputs], np.int32)
+        if not self.use_rgb:
+            return points, category, None, None
+        rgb = np.stack([np.asarray(x["rgb"], np.float32) for x in inputs])
+        choose = np.stack([np.asarray(x["choose"], np.int32) for x in inputs])
+        return points, category, rgb, choose
+
+    def __call__(self, inputs: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
+        """Outputs for every input, as numpy arrays with a leading axis of len(inputs)."""
+        if not inputs:
+            return {}
+        chunks: list[dict[str, np.ndarray]] = []
+        for start in range(0, len(inputs), self.batch_size):
+            part = list(inputs[start : start + self.batch_size])
+            n = len(part)
+            part += [part[-1]] * (self.batch_size - n)  # pad with copies, dropped below
+            out = self.forward(self.state, *self.arrays(part))
+            chunks.append({k: np.asarray(v)[:n] for k, v in out.items()})
+        return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}

@@ -1,0 +1,186 @@
+"""Checkpoint evaluation: `bin/evaluate --config ... --workdir ... [--checkpoint STEP]`.
+
+Runs a trained model on the test frames (plain and with OccAug), writes one result pickle per
+frame in the published format, and reports the NOCS table, the OccAug drop, the completion
+metrics, AP curves and a sheet of examples. Host-side loop; the network runs jitted.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from typing import Any
+
+import numpy as np
+
+from compose_jax.evaluators._frames import Frame, make_frames, sim_rt
+from compose_jax.evaluators.completion import CompletionEvaluator
+from compose_jax.evaluators.nocs import NocsEvaluator
+from compose_jax.evaluators.occlusion import occlusion_table_markdown, relative_drop
+from compose_jax.evaluators.results_io import write_result_pickle
+from compose_jax.evaluators.tables import completion_table_markdown, nocs_table_markdown
+
+log = logging.getLogger("compose_jax.evaluators")
+
+
+def frame_result(frame: Frame, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The published per-image result dict of a frame and the network outputs of its inputs."""
+    n = len(frame.inputs)
+    scale = out["scale"] if n else np.zeros(0)
+    result = dict(frame.gt)
+    result.update(
+        pred_class_ids=np.array([int(x["category"]) + 1 for x in frame.inputs], np.int32),
+        pred_scores=np.array([float(x["score"]) for x in frame.inputs], np.float32),
+        pred_bboxes=np.array([np.asarray(x["bbox"]) for x in frame.inputs]).reshape(n, 4),
+        pred_RTs=np.array(
+            [sim_rt(out["rotation"][i], out["translation"][i], scale[i]) for i in range(n)]
+        ).reshape(n, 4, 4),  # fmt: skip
+        pred_scales=(out["size"] / scale[:, None]).reshape(n, 3) if n else np.zeros((0, 3)),
+    )
+    return result
+
+
+def _example(frame: Frame, x: dict, out: dict, i: int) -> dict[str, Any]:
+    ex = {"points": x["points"], "c_kpt": out["c_kpt"][i], "p_kpt": out["p_kpt"][i],
+          "p_com": out["p_com"][i], "pred_rotation": out["rotation"][i],
+          "pred_translation": out["translation"][i], "pred_size": out["size"][i],
+          "title": frame.name.removeprefix("results_").removesuffix(".pkl")}  # fmt: skip
+    if "gt_index" in x:
+        j = int(x["gt_index"])
+        rt, unit = frame.gt["gt_RTs"][j], frame.gt["gt_scales"][j]
+        s = np.cbrt(np.linalg.det(rt[:3, :3]))
+        ex.update(gt_rotation=rt[:3, :3] / s, gt_translation=rt[:3, 3], gt_size=unit * s)
+    if frame.color is not None:
+        ex.update(rgb=frame.color(), intrinsics=frame.intrinsics)
+    return ex
+
+
+def run_pass(predictor, frames, results_dir: str, *, preset: str, iou_mode: str, tie_order: str,
+             num_examples: int = 0, progress: bool = False):  # fmt: skip
+    """Predicts every frame, writes its pickle, and returns (NocsMetrics, CompletionMetrics, examples)."""
+    from compose_jax.data import CATEGORIES
+
+    os.makedirs(results_dir, exist_ok=True)
+    nocs = NocsEvaluator(preset, iou_mode=iou_mode, tie_order=tie_order)
+    completion = CompletionEvaluator(CATEGORIES)
+    examples: list[dict[str, Any]] = []
+    if progress:
+        from tqdm import tqdm
+
+        frames = tqdm(frames, desc=os.path.basename(results_dir), unit="frame")
+    for frame in frames:
+        out = predictor(frame.inputs)
+        result = frame_result(frame, out)
+        path = os.path.join(results_dir, frame.name)
+        write_result_pickle(path, result)
+        nocs.add(result, where=path)
+        with_gt = [i for i, x in enumerate(frame.inputs) if "model_obs" in x]
+        if with_gt:
+            completion.add(out["p_com"][with_gt],
+                           np.stack([frame.inputs[i]["model_obs"] for i in with_gt]),
+                           np.array([frame.inputs[i]["scale"] for i in with_gt]),
+                           np.array([frame.inputs[i]["category"] for i in with_gt]))  # fmt: skip
+        for i, x in enumerate(frame.inputs):
+            if len(examples) < num_examples:
+                examples.append(_example(frame, x, out, i))
+    return nocs.compute(), completion.compute(), examples
+
+
+def evaluate_checkpoint(
+    workdir: str, *, config=None, step: int | None = None, out_dir: str | None = None,
+    num_frames: int = 100, occlusion: float = 0.25, preset: str = "dpdn",
+    iou_mode: str = "legacy", tie_order: str = "stable", batch_size: int = 8,
+    num_examples: int = 4, speed: bool = False, progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Evaluates the checkpoint of `workdir` and writes everything to `out_dir`.
+
+    Args:
+      workdir: training folder (`checkpoints/` inside).
+      config: a run ConfigDict whose `data` section picks the test set; default: the run's own.
+      step: checkpoint step; default the newest.
+      out_dir: default `workdir/eval_<step>`.
+      num_frames: test frames (procedural; a cap for the real datasets).
+      occlusion: OccAug mask fraction for the second pass (the paper: 0.25); 0 skips it.
+      preset, iou_mode, tie_order: see `NocsEvaluator` (tie order "stable" by default here: the
+        procedural detections all have score 1).
+      batch_size: padded inference batch.
+      num_examples: instances in the example sheet.
+      speed: also time the network at batch 1 and `batch_size` (see `speed.measure_speed`).
+
+    Returns:
+      the dict written to `metrics.json`, plus "out_dir".
+    """
+    from compose_jax._train_config import model_config
+    from compose_jax.evaluators._predictor import Predictor
+    from compose_jax.train import load_model
+
+    model, run_config = load_model(workdir, step)
+    mcfg = model_config(run_config)
+    data_cfg = (config if config is not None else run_config).data
+    step = step if step is not None else _latest_step(workdir)
+    out_dir = out_dir or os.path.join(workdir, f"eval_{step}")
+    os.makedirs(out_dir, exist_ok=True)
+    predictor = Predictor(model, use_rgb=mcfg.use_rgb, batch_size=batch_size)
+    kw = dict(preset=preset, iou_mode=iou_mode, tie_order=tie_order, progress=progress)
+    passes = {"plain": 0.0} | ({"occaug": float(occlusion)} if occlusion > 0 else {})
+    summary: dict[str, Any] = {"workdir": os.path.abspath(workdir), "step": step,
+                               "dataset": data_cfg.dataset, "num_frames": num_frames}  # fmt: skip
+    tables, metrics = [], {}
+    for name, occ in passes.items():
+        frames = make_frames(data_cfg, mcfg, occlusion=occ, num_frames=num_frames)
+        m, comp, examples = run_pass(predictor, frames, os.path.join(out_dir, f"results_{name}"),
+                                     num_examples=num_examples if name == "plain" else 0, **kw)  # fmt: skip
+        metrics[name] = m
+        summary[name] = m.to_dict()
+        summary[f"completion_{name}"] = comp.table()
+        tables.append(f"## {name} ({'OccAug %.0f%%' % (100 * occ) if occ else 'no occlusion'})\n\n"
+                      + nocs_table_markdown(m))  # fmt: skip
+        tables.append(completion_table_markdown({f"ComPose ({name})": comp.table()["mean"]}))
+        if name == "plain":
+            _pictures(m, examples, out_dir)
+    if "occaug" in metrics:
+        summary["occaug_drop_percent"] = relative_drop(metrics["plain"], metrics["occaug"])
+        tables.append("## OccAug\n\n" + occlusion_table_markdown(
+            {"ComPose": (metrics["plain"], metrics["occaug"])}))  # fmt: skip
+    if speed:
+        summary["speed"] = _speed(predictor, data_cfg, mcfg, batch_size, tables)
+    with open(os.path.join(out_dir, "metrics.json"), "w") as f:
+        json.dump(summary, f, indent=1, default=float)
+    with open(os.path.join(out_dir, "metrics.md"), "w") as f:
+        f.write(
+            f"# {os.path.basename(os.path.abspath(workdir))} step {step}\n\n" + "\n".join(tables)
+        )
+    summary["out_dir"] = out_dir
+    summary["markdown"] = "\n".join(tables)
+    return summary
+
+
+def _pictures(metrics, examples, out_dir):
+    from compose_jax.evaluators.plots import plot_ap_curves, plot_example_sheet
+
+    plot_ap_curves(metrics, os.path.join(out_dir, "ap_curves.png"))
+    if examples:
+        plot_example_sheet(examples, os.path.join(out_dir, "examples.png"))
+
+
+def _speed(predictor, data_cfg, mcfg, batch_size, tables):
+    import jax
+
+    from compose_jax.evaluators.speed import measure_speed, speed_table_markdown
+
+    frames = make_frames(data_cfg, mcfg, occlusion=0.0, num_frames=1)
+    inputs = next(iter(frames)).inputs
+    args = {
+        b: (predictor.state, *predictor.arrays((inputs * batch_size)[:b])) for b in {1, batch_size}
+    }
+    report = measure_speed(jax.jit(predictor.forward), args, runs=10, warmup=2)
+    tables.append("## Speed\n\n" + speed_table_markdown(report))
+    return {"device": report["device"], "results": [r.__dict__ for r in report["results"]]}
+
+
+def _latest_step(workdir: str) -> int | None:
+    from compose_jax.checkpoint import Checkpointer
+
+    with Checkpointer(os.path.join(os.path.abspath(workdir), "checkpoints"), save_every=1) as c:
+        return c.latest_step()

@@ -1,0 +1,141 @@
+"""bin/evaluate and bin/predict on a tiny checkpoint trained on procedural data."""
+
+import importlib.util
+import json
+import os
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from compose_jax.evaluators import score_results_dir
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+CACHE = os.environ.get(
+    "COMPOSE_JAX_TEST_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "compose_jax_jit")
+)
+ENV = dict(os.environ, JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PLATFORMS="cpu")
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    from compose_jax.train import train_and_evaluate
+
+    spec = importlib.util.spec_from_file_location(
+        "cfg", os.path.join(ROOT, "configs", "default.py")
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config = module.get_config("runlocal")
+    config.num_devices = 1
+    config.train.num_steps, config.train.checkpoint_every = 2, 2
+    config.train.eval_every, config.train.progress = 0, False
+    wd = str(tmp_path_factory.mktemp("tiny_run"))
+    train_and_evaluate(config, wd)
+    return wd
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=600,
+                          env=ENV, cwd=ROOT, check=False)  # fmt: skip
+
+
+def test_bin_evaluate_checkpoint(workdir, tmp_path):
+    out = tmp_path / "eval"
+    proc = _run("bin/evaluate", "--workdir", workdir, "--num_frames", "2", "--examples", "2",
+                "--out_dir", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "IoU: **legacy**" in proc.stdout and "Drop ↓" in proc.stdout
+    for name in ("plain", "occaug"):
+        assert sorted(os.listdir(out / f"results_{name}")) == ["results_test_0000.pkl",
+                                                               "results_test_0001.pkl"]  # fmt: skip
+    for png in ("ap_curves.png", "examples.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["step"] == 2 and set(summary["occaug_drop_percent"]) >= {"5°2cm", "IoU50"}
+    assert summary["completion_plain"]["mean"]["CD"] > 0
+    # The pickles hold the procedural GT (frame 0 of the test split) and score the same with
+    # --results, i.e. with any tool that reads the published format.
+    from compose_jax.data import ProceduralDataset
+
+    with open(out / "results_plain" / "results_test_0000.pkl", "rb") as f:
+        res = pickle.load(f)
+    ds = ProceduralDataset(split="test", num_frames=2, max_objects=2, augment=False)
+    insts = ds.frame(0).instances
+    assert res["gt_class_ids"].tolist() == [i.category + 1 for i in insts]
+    np.testing.assert_allclose(res["gt_RTs"][0, :3, 3], insts[0].translation)
+    np.testing.assert_allclose(np.linalg.norm(res["gt_scales"], axis=1), 1.0, rtol=1e-6)
+    assert len(res["pred_class_ids"]) <= len(insts) and np.all(res["pred_scores"] == 1.0)
+    metrics, _ = score_results_dir(out / "results_plain", tie_order="stable")
+    assert metrics.to_dict()["table_percent"] == summary["plain"]["table_percent"]
+
+
+def test_bin_predict_point_cloud(workdir, tmp_path):
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(400, 3)) * [0.04, 0.05, 0.03] + [0.05, -0.02, 0.9]
+    trimesh.PointCloud(cloud).export(tmp_path / "mug.ply")
+    proc = _run("bin/predict", "--workdir", workdir, "--category", "mug", "--points",
+                str(tmp_path / "mug.ply"), "--out", str(tmp_path / "mug.png"))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout)
+    rot, srt = np.array(res["rotation"]), np.array(res["sRT"])
+    np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-4)
+    np.testing.assert_allclose(srt[:3, :3], res["scale"] * rot, rtol=1e-6)
+    assert len(res["size"]) == 3 and min(res["size"]) > 0
+    assert res["category"] == "mug" and (tmp_path / "mug.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_predict_errors_before_loading_the_model(workdir, tmp_path):
+    from compose_jax.evaluators.predict import predict
+
+    np.save(tmp_path / "few.npy", np.ones((10, 3)))
+    np.save(tmp_path / "empty.npy", np.zeros((0, 3)))
+    np.save(tmp_path / "ok.npy", np.ones((50, 3)))
+    with pytest.raises(ValueError, match="unknown category 'teapot'"):
+        predict(workdir, "teapot", points_path=str(tmp_path / "ok.npy"))
+    with pytest.raises(ValueError, match="10 valid points"):
+        predict(workdir, "mug", points_path=str(tmp_path / "few.npy"))
+    with pytest.raises(ValueError, match="0 valid points"):
+        predict(workdir, "mug", points_path=str(tmp_path / "empty.npy"))
+    with pytest.raises(ValueError, match="does not exist"):
+        predict(workdir, "mug", points_path=str(tmp_path / "none.ply"))
+    with pytest.raises(ValueError, match="either"):
+        predict(workdir, "mug")
+    with pytest.raises(FileNotFoundError, match="no checkpoints"):
+        predict(str(tmp_path), "mug", points_path=str(tmp_path / "ok.npy"))
+    proc = _run("bin/predict", "--workdir", str(tmp_path), "--category", "mug", "--points",
+                str(tmp_path / "ok.npy"))  # fmt: skip
+    assert proc.returncode == 2 and "no checkpoints" in proc.stderr
+
+
+def test_rgbd_inputs_back_project_the_masked_depth(tmp_path):
+    from PIL import Image
+
+    from compose_jax.evaluators.predict import rgbd_inputs
+
+    depth = np.zeros((48, 64), np.uint16)
+    depth[10:30, 20:40] = 800  # 0.8 m
+    mask = np.zeros((48, 64), np.uint8)
+    mask[12:28, 22:38] = 3
+    Image.fromarray(depth).save(tmp_path / "d.png")
+    Image.fromarray(mask).save(tmp_path / "m.png")
+    ext, color, k = rgbd_inputs(str(tmp_path / "d.png"), str(tmp_path / "m.png"), "60,60,32,24",
+                                mask_id=3, num_points=64, crop_size=32, with_rgb=False)  # fmt: skip
+    pts = ext["points"]
+    assert pts.shape == (64, 3) and color is None and k == (60.0, 60.0, 32.0, 24.0)
+    np.testing.assert_allclose(pts[:, 2], 0.8, rtol=1e-6)
+    u = pts[:, 0] * 60 / 0.8 + 32
+    v = pts[:, 1] * 60 / 0.8 + 24
+    assert (
+        u.min() >= 22 - 1e-4
+        and u.max() <= 37 + 1e-4
+        and v.min() >= 12 - 1e-4
+        and v.max() <= 27 + 1e-4
+    )
+    with pytest.raises(ValueError, match="pixels with depth"):
+        rgbd_inputs(str(tmp_path / "d.png"), str(tmp_path / "m.png"), "camera25", mask_id=9,
+                    num_points=64, crop_size=32, with_rgb=False)  # fmt: skip
