@@ -7,8 +7,6 @@ of the endless procedural stream, and read finite datasets in different orders.
 
 from __future__ import annotations
 
-import importlib
-
 import jax
 import ml_collections
 
@@ -42,14 +40,9 @@ def make_dataset(data: ml_collections.ConfigDict, model: ComPoseConfig, split: s
 
         return NocsDataset(root=data.root, source=_NOCS_SOURCES[data.dataset], **common)
     if data.dataset == "housecat6d":
-        try:
-            module = importlib.import_module("compose_jax.data.housecat6d")
-        except ImportError as err:
-            raise ValueError(
-                "config.data.dataset='housecat6d' needs compose_jax.data.housecat6d, which this "
-                "version does not ship yet"
-            ) from err
-        return module.HouseCat6DDataset(root=data.root, **common)
+        from compose_jax.data.housecat import HouseCat6DDataset
+
+        return HouseCat6DDataset(root=data.root, **common)
     raise ValueError(
         "config.data.dataset must be one of procedural, camera25, real275, housecat6d; "
         f"got {data.dataset!r}"

@@ -17,11 +17,14 @@ import functools
 import json
 import logging
 import os
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 from flax import nnx
+from jax.sharding import Mesh
 
 from compose_jax import ops
 from compose_jax._train_config import model_config, to_tuples
@@ -45,6 +48,8 @@ from compose_jax.sharding import make_mesh, shard_batch
 __all__ = [
     "NonFiniteLossError",
     "TrainState",
+    "Trainer",
+    "build_trainer",
     "initialize_distributed",
     "load_model",
     "make_optimizer_from_config",
@@ -152,6 +157,41 @@ def _json_config(config: ml_collections.ConfigDict) -> dict:
     return json.loads(config.to_json())
 
 
+class Trainer(NamedTuple):
+    """The compiled pieces of a run (see `build_trainer`)."""
+
+    mesh: Mesh
+    graphdef: nnx.GraphDef
+    state: TrainState  # step 0, replicated on `mesh`
+    train_step: Callable  # (state, batch) -> (state, metrics), jitted, state donated
+    eval_step: Callable  # (state, batch) -> {name: sum over batch, "count"}, jitted
+
+
+def build_trainer(config: ml_collections.ConfigDict) -> Trainer:
+    """Model, optimiser, mesh and the jitted steps of `config` (no data, no files).
+
+    Raises:
+      ValueError: inconsistent config (e.g. a batch the device count does not divide).
+    """
+    mcfg = model_config(config)
+    mesh = make_mesh(config.num_devices or None)
+    if config.data.batch_size % mesh.size:
+        raise ValueError(
+            f"config.data.batch_size={config.data.batch_size} is not divisible by the "
+            f"{mesh.size} devices of the mesh"
+        )
+    tx, schedule = make_optimizer_from_config(config)
+    graphdef, state = create_train_state(create_model(mcfg, nnx.Rngs(config.seed)), tx)
+    state = replicate(state, mesh)
+    symmetric = tuple(config.data.symmetric_categories)
+    kwargs = dict(loss_kwargs(mcfg), symmetric_categories=symmetric)
+    train_step = make_train_step(graphdef, tx, functools.partial(_loss_fn, kwargs=kwargs),
+                                 schedule, seed=config.seed, mesh=mesh)
+    eval_fn = functools.partial(_eval_fn, kwargs=kwargs, symmetric=symmetric)
+    eval_step = make_eval_step(graphdef, eval_fn, mesh=mesh)
+    return Trainer(mesh, graphdef, state, train_step, eval_step)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
     """Train (or resume training) the model of `config` in `workdir`; returns the final state.
 
@@ -165,53 +205,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
     """
     workdir = os.path.abspath(workdir)
     os.makedirs(workdir, exist_ok=True)
-    mcfg = model_config(config)
-    mesh = make_mesh(config.num_devices or None)
-    if config.data.batch_size % mesh.size:
-        raise ValueError(
-            f"config.data.batch_size={config.data.batch_size} is not divisible by the "
-            f"{mesh.size} devices of the mesh"
-        )
-    tx, schedule = make_optimizer_from_config(config)
-    graphdef, state = create_train_state(create_model(mcfg, nnx.Rngs(config.seed)), tx)
-    state = replicate(state, mesh)
-    kwargs = dict(loss_kwargs(mcfg), symmetric_categories=tuple(config.data.symmetric_categories))
-    train_step = make_train_step(
-        graphdef,
-        tx,
-        functools.partial(_loss_fn, kwargs=kwargs),
-        schedule,
-        seed=config.seed,
-        mesh=mesh,
-    )
-    eval_fn = functools.partial(
-        _eval_fn, kwargs=kwargs, symmetric=tuple(config.data.symmetric_categories)
-    )
-    eval_step = make_eval_step(graphdef, eval_fn, mesh=mesh)
+    trainer = build_trainer(config)
     config_dict = _json_config(config)
     write_config_json(config_dict, workdir)
-    train_iter, make_val_iter = make_iterators(config, mcfg)
+    train_iter, make_val_iter = make_iterators(config, model_config(config))
     t = config.train
-    with Checkpointer(
-        os.path.join(workdir, "checkpoints"), save_every=t.checkpoint_every, keep=t.keep_checkpoints
-    ) as ckpt:
+    with Checkpointer(os.path.join(workdir, "checkpoints"), save_every=t.checkpoint_every,
+                      keep=t.keep_checkpoints) as ckpt:
         try:
             return run_training(
-                state=state,
-                train_step=train_step,
-                train_iter=train_iter,
-                place_batch=functools.partial(shard_batch, mesh=mesh),
-                workdir=workdir,
-                num_steps=t.num_steps,
-                checkpointer=ckpt,
-                config_dict=config_dict,
-                eval_step=eval_step,
-                make_val_iter=make_val_iter,
-                log_every=t.log_every,
-                eval_every=t.eval_every,
-                eval_batches=t.eval_batches,
-                max_nonfinite_streak=t.max_nonfinite_streak,
-                plot_every=t.plot_every,
+                state=trainer.state, train_step=trainer.train_step, train_iter=train_iter,
+                place_batch=functools.partial(shard_batch, mesh=trainer.mesh), workdir=workdir,
+                num_steps=t.num_steps, checkpointer=ckpt, config_dict=config_dict,
+                eval_step=trainer.eval_step, make_val_iter=make_val_iter,
+                log_every=t.log_every, eval_every=t.eval_every, eval_batches=t.eval_batches,
+                max_nonfinite_streak=t.max_nonfinite_streak, plot_every=t.plot_every,
                 progress=t.progress,
             )
         finally:

@@ -20,13 +20,13 @@ def get_config(arg=None):
     c.data.batch_size = 8
     c.data.num_workers = 1
     c.data.val_frames = 8
-    c.optim.warmup_steps = 50
-    c.train.num_steps = 600
-    c.train.log_every = 10
-    c.train.plot_every = 3
-    c.train.eval_every = 200
+    c.optim.warmup_steps = 20
+    c.train.num_steps = 200
+    c.train.log_every = 5
+    c.train.plot_every = 2
+    c.train.eval_every = 100
     c.train.eval_batches = 0
-    c.train.checkpoint_every = 100
+    c.train.checkpoint_every = 50
     names = [a for a in (arg or "").split(",") if a]
     if "paper" in names:
         names.remove("paper")
