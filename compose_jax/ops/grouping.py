@@ -70,7 +70,7 @@ def ball_query(
     Args:
       points: (B, N, 3) float, the searched cloud.
       centers: (B, M, 3) float, the query centres.
-      radius: static float > 0.
+      radius: float > 0 (a Python number or a traced scalar).
       max_neighbors: static int K >= 1.
       mask: optional (B, N) bool, True for real points of ``points``.
 
@@ -80,7 +80,7 @@ def ball_query(
     b, n, _ = check_points("points", points)
     check_points("centers", centers, batch=b)
     k = check_positive_int("max_neighbors", max_neighbors)
-    if not float(radius) > 0:
+    if isinstance(radius, int | float) and not radius > 0:  # a traced radius is not checked
         raise ValueError(f"radius must be > 0, got {radius!r}")
     mask = check_mask("mask", mask, (b, n))
     d2 = pairwise_sq_dists(centers, points)  # (B, M, N)

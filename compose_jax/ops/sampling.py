@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from compose_jax.ops._validate import check_mask, check_points, check_positive_int
@@ -44,11 +45,10 @@ def sample_farthest_points(
     """
     b, n, _ = check_points("points", points)
     m = check_positive_int("num_samples", num_samples)
-    if (
-        isinstance(start_index, bool)
-        or not isinstance(start_index, int)
-        or not 0 <= start_index < n
-    ):
+    if isinstance(start_index, bool) or not isinstance(start_index, int | np.integer):
+        raise ValueError(f"start_index must be an int in [0, {n}), got {start_index!r}")
+    start_index = int(start_index)
+    if not 0 <= start_index < n:
         raise ValueError(f"start_index must be an int in [0, {n}), got {start_index!r}")
     mask = check_mask("mask", mask, (b, n))
     x, y, z = points[..., 0], points[..., 1], points[..., 2]  # structure of arrays (jax_stack §8)

@@ -139,19 +139,17 @@ def test_repeated_singular_values_regression():
         np.testing.assert_allclose(np.sum(g * delta), fd, rtol=1e-6, atol=1e-8)
 
 
-@pytest.mark.parametrize("case", ["generic", "planar", "weighted"])
+@pytest.mark.parametrize("case", ["weighted_reflection", "planar"])
 def test_check_grads_float64(case):
     with jax.enable_x64(True):
         rng = np.random.default_rng(6)
         src = rng.normal(size=(2, 6, 3))
         if case == "planar":
             src[..., 2] = 0.0
+        # diag(..., -1): the best orthogonal map is a reflection, so the flip branch is exercised.
         dst = src @ np.diag([0.5, 1.5, -1.0]) + 0.1 * rng.normal(size=src.shape)
-        w = rng.uniform(0.5, 1.0, size=(2, 6)) if case == "weighted" else None
-
-        def fn(a, b):
-            return ops.umeyama(a, b, weights=w)
-
+        w = rng.uniform(0.5, 1.0, size=(2, 6)) if case != "planar" else None
+        fn = jax.jit(lambda a, b: ops.umeyama(a, b, weights=w))
         check_grads(fn, (src, dst), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
         if case != "planar":
             check_grads(
