@@ -78,6 +78,15 @@ def test_fps_duplicates_and_small_norm_skip():
         np.testing.assert_array_equal(idx[b], ref.fps(pts[b], M, skip_small_norm=True))
 
 
+def test_fps_ties_on_integer_grid():
+    # Integer coordinates: squared distances are exact in float32, so argmax ties are real ties
+    # and must resolve to the lowest index, as in the reference.
+    g = np.random.default_rng(22).integers(-2, 3, size=(B, N, 3)).astype(np.float32)
+    idx = np.asarray(fps(g, M)[0])
+    for b in range(B):
+        np.testing.assert_array_equal(idx[b], ref.fps(g[b], M))
+
+
 # --- ball query ----------------------------------------------------------------------------
 
 
@@ -107,6 +116,16 @@ def test_ball_query_duplicates_in_index_order():
     nb = ball(pts, np.zeros((1, 1, 3), np.float32), radius=1.0, max_neighbors=6)
     np.testing.assert_array_equal(nb.idx[0, 0], [0, 1, 2, 0, 0, 0])
     np.testing.assert_array_equal(nb.mask[0, 0], [True] * 3 + [False] * 3)
+
+
+def test_ball_query_n_equals_m_on_integer_grid():
+    g = np.random.default_rng(23).integers(-2, 3, size=(B, N, 3)).astype(np.float32)
+    nb = ball(g, g, radius=1.5, max_neighbors=6)  # centres == points: every centre hits itself
+    for b in range(B):
+        idx, valid = ref.ball_query(g[b], g[b], 1.5, 6)
+        np.testing.assert_array_equal(nb.idx[b], idx)
+        np.testing.assert_array_equal(nb.mask[b], valid)
+    assert np.asarray(nb.mask[..., 0]).all()
 
 
 # --- kNN -----------------------------------------------------------------------------------
