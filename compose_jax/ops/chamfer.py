@@ -102,7 +102,14 @@ def chamfer_distance(
         _auto_block(b, n, m) if block_size is None else check_positive_int("block_size", block_size)
     )
     block = min(block, n)
+    # Search in a frame centred on x: the |a|^2 + |b|^2 - 2ab expansion loses precision with the
+    # clouds' distance from the origin (camera-frame objects sit ~1 m away).
     xs, ys = lax.stop_gradient(x), lax.stop_gradient(y)
+    w = x_mask.astype(dtype)[..., None]
+    centre = jnp.sum(xs * w, axis=1, keepdims=True) / jnp.maximum(
+        jnp.sum(w, axis=1, keepdims=True), 1
+    )
+    xs, ys = xs - centre, ys - centre
     x_nn = _nearest(xs, ys, y_mask, block)
     # The y -> x pass uses blocks of y holding as many pairs as one x block.
     y_nn = _nearest(ys, xs, x_mask, m if block == n else max(1, min(m, block * m // n)))

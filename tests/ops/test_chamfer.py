@@ -54,6 +54,17 @@ def test_identical_and_duplicate_clouds():
     assert np.isfinite(g).all()  # sqrt at distance 0 has a 0, not infinite, derivative
 
 
+def test_far_from_origin():
+    # Clouds 100 units away: without re-centring, the matmul expansion's float32 rounding
+    # (~|p|^2 * 1e-7 = 1e-3) picks wrong neighbours and the value drifts off the reference.
+    x, y = _clouds(8)
+    x, y = x * 0.05 + 100.0, y * 0.05 + 100.0
+    got = chamfer(x, y)
+    for b in range(B):
+        want = ref.chamfer(x[b].astype(np.float64), y[b].astype(np.float64))
+        np.testing.assert_allclose([got.x_to_y[b], got.y_to_x[b]], want, rtol=1e-4)
+
+
 @pytest.mark.parametrize("block_size", [1, 7, N])
 def test_blockwise_equals_dense(block_size):
     x, y = _clouds(3)
