@@ -9,6 +9,7 @@ tests call it with a tiny model. The data iterator protocol is: `next(it)` gives
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import signal
@@ -99,6 +100,78 @@ def _progress(total: int, initial: int, enabled: bool):
     return tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)
 
 
+class _Loop:
+    """State of one `run_training` call: the counters, the metric window, the writers."""
+
+    def __init__(self, state, train_iter, checkpointer, workdir, num_steps, progress):
+        start = checkpointer.latest_step()
+        if start is not None:
+            tree, data_state, _ = checkpointer.restore(state_to_tree(state), start)
+            state = state_from_tree(tree)
+            train_iter.set_state(data_state)
+            log.info("resumed from step %d in %s", start, checkpointer.directory)
+        self.state, self.train_iter, self.checkpointer = state, train_iter, checkpointer
+        self.step = int(jax.device_get(state.step))
+        self.writer = MetricsWriter(workdir, resume_step=self.step)
+        self.png = os.path.join(workdir, "training_curves.png")
+        self.bar = _progress(num_steps, self.step, progress)
+        self.window: list[dict] = []
+        self.t_window, self.first = time.perf_counter(), True
+
+    def record(self, metrics: dict, dt: float, max_streak: int) -> None:
+        if self.first:  # trace + compile + first step: kept out of the throughput window
+            self.writer.write("train", self.step, {"first_step_s": dt})
+            self.first, self.t_window = False, time.perf_counter()
+        else:
+            self.window.append(metrics | {"step_time_s": dt})
+        if metrics["nonfinite_streak"] >= max_streak:
+            raise NonFiniteLossError(
+                f"{int(metrics['nonfinite_streak'])} consecutive steps (up to step {self.step}) "
+                "had a non-finite loss or gradient; their updates were skipped and the run stops "
+                f"here. Newest good checkpoint: step {self.checkpointer.latest_step()} in "
+                f"{self.checkpointer.directory}. Try a lower --config.optim.learning_rate or "
+                "--config.optim.grad_clip_norm=1.0."
+            )
+
+    def flush(self, plot: bool) -> None:
+        """Write the window's mean metrics (one metrics.jsonl row) and reset it."""
+        if not self.window:
+            return
+        elapsed = time.perf_counter() - self.t_window
+        row = {k: float(np.mean([m[k] for m in self.window])) for k in self.window[0]}
+        row["steps_per_s"] = len(self.window) / max(elapsed, 1e-9)
+        row["nonfinite_total"] = int(jax.device_get(self.state.nonfinite_total))
+        self.writer.write("train", self.step, row)
+        if self.bar is not None:
+            self.bar.set_postfix(loss=f"{row['loss']:.4g}", refresh=False)
+        if plot:
+            plot_curves(self.writer.path, self.png)
+        self.window, self.t_window = [], time.perf_counter()
+
+    def save(self, config_dict: dict, force: bool = False) -> None:
+        self.checkpointer.save(
+            self.step,
+            state_to_tree(self.state),
+            force=force,
+            data_state=self.train_iter.get_state(),
+            config=config_dict,
+        )
+
+    def evaluate(self, eval_step, make_val_iter, place_batch, eval_batches) -> None:
+        if eval_step is None or make_val_iter is None:
+            return
+        t0 = time.perf_counter()
+        scalars = _validate(eval_step, self.state, make_val_iter, place_batch, eval_batches)
+        self.writer.write("val", self.step, scalars | {"eval_time_s": time.perf_counter() - t0})
+        plot_curves(self.writer.path, self.png)
+        if self.bar is not None:
+            shown = [k for k in _SHOWN if k in scalars] or sorted(scalars)
+            text = ", ".join(f"{k} {scalars[k]:.4g}" for k in shown)
+            self.bar.write(f"step {self.step} val: {text}")
+        if not self.window:  # keep validation time out of the next throughput window
+            self.t_window = time.perf_counter()
+
+
 def run_training(
     *,
     state: TrainState,
@@ -121,96 +194,41 @@ def run_training(
     """Train until `num_steps` (resuming from `checkpointer`'s latest step) or a stop signal.
 
     Each step: next host batch -> `place_batch` (device, sharded) -> `train_step`. Every
-    `log_every` steps the window's mean metrics go to metrics.jsonl with steps/s and step time;
-    every `eval_every` steps (and at the end) `eval_step` runs over `make_val_iter()` (its outputs
-    are per-batch sums plus a `count`); checkpoints follow `checkpointer.save_every`, plus one at
-    the end or on SIGTERM/SIGINT. After `max_nonfinite_streak` skipped steps in a row it raises
+    `log_every` steps the window's mean metrics go to metrics.jsonl with steps/s and step time
+    (the PNG is redrawn every `plot_every` rows); every `eval_every` steps and at the end
+    `eval_step` runs over `make_val_iter()` (outputs: per-batch sums plus a `count`; at most
+    `eval_batches` batches, 0 = all); checkpoints follow `checkpointer.save_every`, plus one at the
+    end or on SIGTERM/SIGINT. After `max_nonfinite_streak` skipped steps in a row it raises
     NonFiniteLossError without saving, so the newest checkpoint on disk is the last good one.
 
     Returns:
       The final TrainState (at `num_steps`, or where a signal stopped it).
     """
-    start = checkpointer.latest_step()
-    if start is not None:
-        tree, data_state, _ = checkpointer.restore(state_to_tree(state), start)
-        state = state_from_tree(tree)
-        train_iter.set_state(data_state)
-        log.info("resumed from step %d in %s", start, checkpointer.directory)
-    step = int(jax.device_get(state.step))
-    writer = MetricsWriter(workdir, resume_step=step)
-    metrics_path, png_path = writer.path, os.path.join(workdir, "training_curves.png")
-    bar = _progress(num_steps, step, progress)
-    window: list[dict] = []
-    t_window, first = time.perf_counter(), True
-
-    def evaluate():
-        if eval_step is None or make_val_iter is None:
-            return
-        t0 = time.perf_counter()
-        scalars = _validate(eval_step, state, make_val_iter, place_batch, eval_batches)
-        writer.write("val", step, scalars | {"eval_time_s": time.perf_counter() - t0})
-        plot_curves(metrics_path, png_path)
-        if bar is not None:
-            shown = [k for k in _SHOWN if k in scalars] or sorted(scalars)
-            bar.write(f"step {step} val: " + ", ".join(f"{k} {scalars[k]:.4g}" for k in shown))
-
+    loop = _Loop(state, train_iter, checkpointer, workdir, num_steps, progress)
+    evaluate = functools.partial(loop.evaluate, eval_step, make_val_iter, place_batch, eval_batches)
     try:
         with stop_on_signals() as stop:
-            while step < num_steps and not stop:
+            while loop.step < num_steps and not stop:
                 t0 = time.perf_counter()
-                batch = place_batch(next(train_iter))
-                state, metrics = train_step(state, batch)
+                loop.state, metrics = train_step(loop.state, place_batch(next(train_iter)))
                 metrics = jax.device_get(metrics)
-                step += 1
-                dt = time.perf_counter() - t0
-                if first:
-                    writer.write("train", step, {"first_step_s": dt})
-                    first, t_window = False, time.perf_counter()
-                else:
-                    window.append(metrics | {"step_time_s": dt})
-                if metrics["nonfinite_streak"] >= max_nonfinite_streak:
-                    raise NonFiniteLossError(
-                        f"{int(metrics['nonfinite_streak'])} consecutive steps (up to step {step}) "
-                        "had a non-finite loss or gradient; their updates were skipped and the run "
-                        f"stops here. Newest good checkpoint: step {checkpointer.latest_step()} in "
-                        f"{checkpointer.directory}. Try a lower --config.optim.learning_rate or "
-                        "--config.optim.grad_clip_norm=1.0."
-                    )
-                if window and (step % log_every == 0 or step == num_steps):
-                    elapsed = time.perf_counter() - t_window
-                    row = {k: float(np.mean([m[k] for m in window])) for k in window[0]}
-                    row |= {"steps_per_s": len(window) / max(elapsed, 1e-9)}
-                    row |= {"nonfinite_total": int(jax.device_get(state.nonfinite_total))}
-                    writer.write("train", step, row)
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{row['loss']:.4g}", refresh=False)
-                    if plot_every and (step // log_every) % plot_every == 0:
-                        plot_curves(metrics_path, png_path)
-                    window, t_window = [], time.perf_counter()
-                checkpointer.save(
-                    step,
-                    state_to_tree(state),
-                    data_state=train_iter.get_state(),
-                    config=config_dict,
-                )
-                if eval_every and step % eval_every == 0 and step < num_steps:
+                loop.step += 1
+                loop.record(metrics, time.perf_counter() - t0, max_nonfinite_streak)
+                if loop.step % log_every == 0 or loop.step == num_steps:
+                    loop.flush(plot=bool(plot_every) and (loop.step // log_every) % plot_every == 0)
+                loop.save(config_dict)
+                if eval_every and loop.step % eval_every == 0 and loop.step < num_steps:
                     evaluate()
-                if bar is not None:
-                    bar.update(1)
+                if loop.bar is not None:
+                    loop.bar.update(1)
             if stop:
-                log.warning("stopped by signal at step %d", step)
-            checkpointer.save(
-                step,
-                state_to_tree(state),
-                data_state=train_iter.get_state(),
-                config=config_dict,
-                force=True,
-            )
-            if step >= num_steps and not stop:
+                log.warning("stopped by signal at step %d", loop.step)
+            loop.save(config_dict, force=True)
+            if loop.step >= num_steps and not stop:
                 evaluate()
-            plot_curves(metrics_path, png_path)
+            plot_curves(loop.writer.path, loop.png)
     finally:
-        if bar is not None:
-            bar.close()
+        if loop.bar is not None:
+            loop.bar.close()
         checkpointer.wait()
-    return state
+    return loop.state
