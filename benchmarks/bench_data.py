@@ -3,10 +3,11 @@
   bin/bench data                 # 640x480, 1024 points, batch 24 (the paper's settings)
   bin/bench data --frames 10 --repeats 3 --workers 1,2
 
-Prints samples/s of the in-process generator (depth-only and RGB-D), samples per CPU-second
-(per core), and the pipeline's samples/s with worker processes, next to what a training step of
-1-5 s at batch 24 consumes (24 / step_time samples/s). Medians over repeats; the machine load is
-printed because shared machines make single runs noisy.
+Prints samples/s of the in-process generator (depth-only with cold and warm shape caches, RGB-D),
+samples per CPU-second (= per core; robust to other load), the pipeline's samples/s with worker
+processes, and how many cores of generation a training step of 1-5 s at batch 24 needs
+(24 / step_time / per-core rate). Medians over repeats; the machine load is printed because
+shared machines make wall-clock rates noisy.
 """
 
 import argparse
@@ -85,27 +86,31 @@ def main(argv=None):
         image_size=(args.height, args.width), num_points=args.points, num_model_points=args.points
     )
     print(f"\nsettings: {args.width}x{args.height}, {args.points} points, batch {args.batch}")
-    print("| source | samples/s (wall) | samples per CPU-second |")
+    print("| source | samples/s (wall) | samples per CPU-second (one core) |")
     print("|---|---|---|")
-    rates = {}
-    for name, rgb in (("generator, depth only", False), ("generator, RGB-D (224 crops)", True)):
-        ds = ProceduralDataset(split="train", with_rgb=rgb, **common)
+    per_core = {}
+    settings = (
+        ("depth only, cold shape caches", "depth cold", False, None),
+        ("depth only, warm shape caches", "depth warm", False, 20),
+        ("RGB-D (224 crops), warm shape caches", "RGB-D warm", True, 20),
+    )
+    for name, short, rgb, pool in settings:
+        ds = ProceduralDataset(split="train", with_rgb=rgb, num_shapes=pool, **common)
         wall, cpu = _generator(ds, args.frames, args.repeats)
-        rates[rgb] = wall
-        print(f"| {name} | {wall:.1f} | {cpu:.1f} |")
+        per_core[short] = cpu
+        print(f"| generator, {name} | {wall:.1f} | {cpu:.1f} |")
     ds = ProceduralDataset(split="train", **common)
     for w in [int(x) for x in args.workers.split(",") if x]:
         rate = _pipeline(ds, args.batch, w, args.batches)
         print(f"| pipeline, depth only, {w} worker(s) | {rate:.1f} | - |")
     print(
-        f"\n| training step at batch {args.batch} | consumes samples/s | generator (1 core) / need |"
+        f"\n| training step at batch {args.batch} | consumes samples/s | cores of generation needed |"
     )
     print("|---|---|---|")
     for step in (1.0, 2.0, 5.0):
         need = args.batch / step
-        print(
-            f"| {step:.0f} s | {need:.1f} | {rates[False] / need:.1f}x depth, {rates[True] / need:.1f}x RGB-D |"
-        )
+        cores = ", ".join(f"{need / r:.2f} ({n})" for n, r in per_core.items())
+        print(f"| {step:.0f} s | {need:.1f} | {cores} |")
     return 0
 
 

@@ -69,35 +69,39 @@ def render_scene(
       k: (4,) float (fx, fy, cx, cy).
       image_size: (H, W).
       plane: (normal (3,), offset float, colour_fn) with plane points x satisfying n·x = offset in
-        the camera frame; colour_fn maps (P, 3) camera points to (P, 3) albedo.
+        the camera frame; colour_fn(z (H, W), a (W,), b (H,)) maps the plane depth of pixel rays
+        (a_u, b_v, 1) to (H, W, 3) float32 albedo.
       light: (3,) float unit vector towards the light, camera frame.
       with_color: shade the colour image (skipped for depth-only data: ``color`` is then None).
     Returns:
       ``Render``.
     """
     h, w = image_size
-    depth = np.zeros((h, w), np.float64)
     mask = np.zeros((h, w), np.int16)
     coord = np.zeros((h, w, 3), np.float32)
-    color = np.zeros((h, w, 3), np.float32) if with_color else None
     part_pixels = np.zeros(len(objects), np.int64)
     dirs = _pixel_rays(tuple(float(x) for x in k), (h, w))
+    # ray (a_u, b_v, 1) is separable, so per-pixel plane terms are sums of a row and a column
+    ray_u, ray_v = dirs[0, :, 0].astype(np.float32), dirs[:, 0, 1].astype(np.float32)
 
     normal, offset, colour_fn = plane
-    denom = dirs @ normal
+    n32 = np.asarray(normal, np.float32)
+    denom = n32[0] * ray_u[None, :] + n32[1] * ray_v[:, None] + n32[2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        z_plane = np.where(np.abs(denom) > 1e-9, offset / denom, 0.0)
+        z_plane = np.where(np.abs(denom) > 1e-9, np.float32(offset) / denom, np.float32(0))
     plane_hit = (z_plane > 0) & (z_plane < max_depth)
-    depth[plane_hit] = z_plane[plane_hit]
+    depth = np.where(plane_hit, z_plane, np.float32(0)).astype(np.float64)
+    color = None
     if with_color:
-        pts = dirs[plane_hit] * z_plane[plane_hit, None]
         # flat plane: one Lambert factor for all its pixels (normal turned towards the camera)
         n_cam = normal if offset < 0 else -normal
-        lam = ambient + (1.0 - ambient) * max(float(n_cam @ light), 0.0)
-        color[plane_hit] = colour_fn(pts) * np.float32(lam)
+        lam = np.float32(ambient + (1.0 - ambient) * max(float(n_cam @ light), 0.0))
         # background beyond the plane: a dim vertical gradient
-        vv = np.broadcast_to(np.arange(h)[:, None], (h, w))
-        color[~plane_hit] = (0.25 + 0.2 * vv[~plane_hit, None] / h) * np.array([0.8, 0.85, 1.0])
+        back = (0.25 + 0.2 * np.arange(h, dtype=np.float32) / h)[:, None, None] * np.array(
+            [0.8, 0.85, 1.0], np.float32
+        )
+        texture = colour_fn(z_plane, ray_u, ray_v) * lam
+        color = np.where(plane_hit[..., None], texture, back).astype(np.float32)
 
     hits = _cast_objects(objects, k, image_size, dirs)
     if hits is not None:

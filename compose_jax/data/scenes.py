@@ -150,15 +150,17 @@ def _plane_colour_fn(rng, r_cw, cam_pos):
     wood = rng.random() < 0.5
 
     ax, az = r_cw[:, 0].astype(np.float32), r_cw[:, 2].astype(np.float32)
+    f32 = np.float32
 
-    def colour(points_cam):
-        pts = points_cam.astype(np.float32)
-        wx, wz = pts @ ax + np.float32(cam_pos[0]), pts @ az + np.float32(cam_pos[2])
+    def colour(z, ray_u, ray_v):
+        # world = p_cam @ r_cw + cam_pos with p_cam = z (a_u, b_v, 1)
+        wx = z * (ax[0] * ray_u[None, :] + ax[1] * ray_v[:, None] + ax[2]) + f32(cam_pos[0])
+        wz = z * (az[0] * ray_u[None, :] + az[1] * ray_v[:, None] + az[2]) + f32(cam_pos[2])
         if wood:
-            t = 0.5 + 0.5 * np.sin(np.float32(freq) * wx + 2 * np.sin(3 * wz))
+            t = f32(0.5) + f32(0.5) * np.sin(f32(freq) * wx + 2 * np.sin(3 * wz))
         else:
-            t = (np.floor(wx * (freq / 2)) + np.floor(wz * (freq / 2))) % 2
-        return a.astype(np.float32) + (b - a).astype(np.float32) * t[:, None]
+            t = ((np.floor(wx * f32(freq / 2)) + np.floor(wz * f32(freq / 2))) % 2).astype(f32)
+        return a.astype(f32) + (b - a).astype(f32) * t[..., None]
 
     return colour
 
@@ -248,7 +250,8 @@ def make_scene(
     gain, noise_rng = rng.uniform(0.8, 1.2), np.random.default_rng(rng.integers(2**63))
     color = None
     if with_color:
-        color = out.color.astype(np.float32) * gain + noise_rng.normal(0, 2.0, out.color.shape)
+        noise = noise_rng.standard_normal(out.color.shape, dtype=np.float32)
+        color = out.color.astype(np.float32) * np.float32(gain) + np.float32(2.0) * noise
         color = np.clip(color, 0, 255).astype(np.uint8)
     depth = _render.corrupt_depth(out.depth, rng) if depth_noise else out.depth
     instances = []
