@@ -121,8 +121,10 @@ def knn_points(
     d2 = pairwise_sq_dists(queries, points)
     neg = jnp.where(mask[:, None, :], -d2, -jnp.inf)
     # lax.top_k beat a stable sort (20x) and k rounds of argmin (4x) at B=24, N=1024, M=64,
-    # K=16/32 on the project CPU; it returns the lower index first among ties.
-    _, idx = lax.top_k(neg, k)
+    # K=16/32 on the project CPU, and returns the lower index first among ties. The barrier keeps
+    # XLA from fusing the post-processing below into it, which rewrote the TopK into a full sort
+    # and made the op ~15x slower on CPU.
+    _, idx = lax.optimization_barrier(lax.top_k(neg, k))
     n_valid = jnp.sum(mask, axis=1)[:, None, None]
     valid = jnp.broadcast_to(jnp.arange(k)[None, None, :] < n_valid, (b, m, k))
     idx = jnp.where(valid, idx, jnp.where(valid[..., :1], idx[..., :1], 0)).astype(jnp.int32)
