@@ -58,6 +58,7 @@ class KeypointCompletion(nnx.Module):
                 d,
                 (config.coarse_hidden, 3 * config.num_missing),
                 final_init_scale=config.head_init_scale,
+                final_bias_std=config.coarse_init_spread,
                 rngs=rngs,
             )
             self.query_pe = PositionEmbedding(

@@ -64,6 +64,9 @@ class ComPoseConfig:
     points_per_keypoint: int = 16
     dense_completion: bool = True
     coarse_hidden: int = 512
+    # std (m) of the initial C_miss around the centroid: distinct starting points, so the
+    # Chamfer loss does not start from one collapsed cluster
+    coarse_init_spread: float = 0.05
     score_hidden: int = 128
     # --- geometric relation encoding --------------------------------------------------------
     relation_encoding: bool = True
@@ -146,9 +149,9 @@ def tiny_config(**overrides) -> ComPoseConfig:
         sa_mlps=((8, 8, 16), (16, 16, 32), (32, 32, 32), (32, 32, 32)),
         fp_mlps=((32, 32), (32, 32), (32, 32), (32, 32)),
         pe_hidden=32,
-        num_missing=16,
-        num_visible=8,
-        num_keypoints=16,
+        num_missing=32,
+        num_visible=16,
+        num_keypoints=32,
         points_per_keypoint=8,
         coarse_hidden=64,
         score_hidden=32,

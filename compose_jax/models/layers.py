@@ -26,6 +26,7 @@ class MLP(nnx.Module):
         *,
         final_activation: bool = False,
         final_init_scale: float = 1.0,
+        final_bias_std: float = 0.0,
         rngs: nnx.Rngs,
     ):
         if not widths:
@@ -36,7 +37,16 @@ class MLP(nnx.Module):
         last_init = nnx.initializers.variance_scaling(
             final_init_scale**2, "fan_in", "truncated_normal"
         )
-        layers.append(nnx.Linear(dims[-2], dims[-1], kernel_init=last_init, rngs=rngs))
+        last_bias = nnx.initializers.normal(final_bias_std) if final_bias_std else None
+        layers.append(
+            nnx.Linear(
+                dims[-2],
+                dims[-1],
+                kernel_init=last_init,
+                bias_init=last_bias or nnx.initializers.zeros_init(),
+                rngs=rngs,
+            )
+        )
         self.layers = nnx.List(layers)
         self.final_activation = final_activation
 
