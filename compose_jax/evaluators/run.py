@@ -146,7 +146,7 @@ def evaluate_checkpoint(
     if speed:
         summary["speed"] = _speed(predictor, data_cfg, mcfg, batch_size, tables)
     with open(os.path.join(out_dir, "metrics.json"), "w") as f:
-        json.dump(summary, f, indent=1, default=float)
+        json.dump(_json_ready(summary), f, indent=1, allow_nan=False)
     with open(os.path.join(out_dir, "metrics.md"), "w") as f:
         f.write(
             f"# {os.path.basename(os.path.abspath(workdir))} step {step}\n\n" + "\n".join(tables)
@@ -154,6 +154,19 @@ def evaluate_checkpoint(
     summary["out_dir"] = out_dir
     summary["markdown"] = "\n".join(tables)
     return summary
+
+
+def _json_ready(value):
+    """NaN -> None and numpy scalars -> Python numbers, recursively (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and value != value:
+        return None
+    return value
 
 
 def _pictures(metrics, examples, out_dir):

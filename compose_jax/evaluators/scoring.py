@@ -26,7 +26,7 @@ def score_results_dir(
     metrics = evaluator.compute()
     if json_path is not None:
         with open(json_path, "w") as f:
-            json.dump(metrics.to_dict(), f, indent=1)
+            json.dump(metrics.to_dict(), f, indent=1, allow_nan=False)
     if plot_path is not None:
         from compose_jax.evaluators.plots import plot_ap_curves
 

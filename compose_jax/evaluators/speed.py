@@ -93,3 +93,37 @@ def speed_table_markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {r.batch_size} | {r.compile_ms / 1e3:.2f} | {r.call_ms:.2f} | "
                      f"{r.ms_per_instance:.3f} | {r.instances_per_s:.1f} | {r.ms_per_frame:.2f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def benchmark_network(*, batch_sizes=(1, 24), runs: int = 10, use_rgb: bool = False) -> dict:
+    """Speed of the paper-sized ComPose (untrained weights; speed does not depend on them).
+
+    Inputs are procedural-like clouds: (B, 1024, 3) float32 around z = 0.8 m, category 0.
+    """
+    import numpy as np
+
+    from compose_jax.evaluators._predictor import Predictor
+    from compose_jax.models import ComPoseConfig, create_model
+
+    config = ComPoseConfig(use_rgb=use_rgb, feature_dim=256 if use_rgb else 128)
+    predictor = Predictor(create_model(config, 0), use_rgb=use_rgb, batch_size=1)
+    rng = np.random.default_rng(0)
+    inputs = {}
+    for b in batch_sizes:
+        x = [{"points": (rng.normal(size=(config.num_points, 3)) * 0.05 + [0, 0, 0.8]).astype(np.float32),
+              "category": 0, "rgb": np.zeros((config.image_size, config.image_size, 3), np.float32),
+              "choose": np.zeros(config.num_points, np.int32)} for _ in range(b)]  # fmt: skip
+        inputs[b] = (predictor.state, *predictor.arrays(x))
+    return measure_speed(predictor.forward, inputs, runs=runs, warmup=2)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="ComPose inference speed (paper-sized network)")
+    parser.add_argument("--batch_sizes", default="1,24")
+    parser.add_argument("--runs", type=int, default=10)
+    parser.add_argument("--rgbd", action="store_true")
+    a = parser.parse_args()
+    sizes = tuple(int(b) for b in a.batch_sizes.split(","))
+    print(speed_table_markdown(benchmark_network(batch_sizes=sizes, runs=a.runs, use_rgb=a.rgbd)))

@@ -19,10 +19,7 @@ CACHE = os.environ.get(
 ENV = dict(os.environ, JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PLATFORMS="cpu")
 
 
-@pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
-    from compose_jax.train import train_and_evaluate
-
+def _runlocal_config():
     spec = importlib.util.spec_from_file_location(
         "cfg", os.path.join(ROOT, "configs", "default.py")
     )
@@ -32,8 +29,36 @@ def workdir(tmp_path_factory):
     config.num_devices = 1
     config.train.num_steps, config.train.checkpoint_every = 2, 2
     config.train.eval_every, config.train.progress = 0, False
+    return config
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    """A runlocal checkpoint at step 2 in the layout `bin/train` writes.
+
+    By default the state is the initialised model saved through the training package's own
+    state and checkpoint code (compiling the train step would cost 40-150 s of the test budget;
+    tests/train covers train_and_evaluate). COMPOSE_JAX_E2E_TRAIN=1 trains it for real instead.
+    """
+    config = _runlocal_config()
     wd = str(tmp_path_factory.mktemp("tiny_run"))
-    train_and_evaluate(config, wd)
+    if os.environ.get("COMPOSE_JAX_E2E_TRAIN") == "1":
+        from compose_jax.train import train_and_evaluate
+
+        train_and_evaluate(config, wd)
+        return wd
+    from flax import nnx
+
+    from compose_jax._train_config import model_config
+    from compose_jax._train_state import create_train_state, state_to_tree
+    from compose_jax.checkpoint import Checkpointer
+    from compose_jax.models import create_model
+    from compose_jax.train import make_optimizer_from_config
+
+    tx, _ = make_optimizer_from_config(config)
+    _, state = create_train_state(create_model(model_config(config), nnx.Rngs(config.seed)), tx)
+    with Checkpointer(os.path.join(wd, "checkpoints"), save_every=1) as ckpt:
+        ckpt.save(2, state_to_tree(state), config=json.loads(config.to_json()), force=True)
     return wd
 
 

@@ -1,0 +1,68 @@
+"""Checkpoint-evaluation frames and result assembly, without a network (GT poses as outputs)."""
+
+import numpy as np
+
+from compose_jax.data import ProceduralDataset
+from compose_jax.evaluators import NocsEvaluator
+from compose_jax.evaluators._frames import nocs_detection_frames, procedural_frames
+from compose_jax.evaluators.run import frame_result
+
+SMALL = dict(image_size=(120, 160), num_points=64, num_model_points=128, crop_size=32)
+
+
+def _gt_outputs(frame, gt_rows):
+    """Network-like outputs equal to the GT pose of each input's GT row."""
+    rts = frame.gt["gt_RTs"][gt_rows]
+    s = np.cbrt(np.linalg.det(rts[:, :3, :3]))
+    return {"rotation": rts[:, :3, :3] / s[:, None, None], "translation": rts[:, :3, 3],
+            "scale": s, "size": frame.gt["gt_scales"][gt_rows] * s[:, None]}  # fmt: skip
+
+
+def _score(frames_and_rows):
+    ev = NocsEvaluator(tie_order="stable", curves=False)
+    for frame, rows in frames_and_rows:
+        ev.add(frame_result(frame, _gt_outputs(frame, rows)))
+    return ev.compute()
+
+
+def test_procedural_frames_with_gt_outputs_are_perfect():
+    # GT masks are the detections; with the GT pose as output every visible instance is a TP
+    # everywhere. A skipped instance (<= 16 pixels) would be a miss, so the recall equals the
+    # fraction of instances with a sample.
+    ds = ProceduralDataset(split="test", num_frames=3, augment=False, **SMALL)
+    frames = list(procedural_frames(ds, 3))
+    pairs = [(f, np.array([x["gt_index"] for x in f.inputs], int)) for f in frames]
+    m = _score(pairs)
+    has_gt = m.num_gt > 0
+    detected = np.zeros(6)
+    for f, rows in pairs:
+        for j in rows:
+            detected[f.gt["gt_class_ids"][j] - 1] += 1
+    recall = detected[has_gt] / m.num_gt[has_gt]
+    np.testing.assert_allclose(m.iou_ap[has_gt, -1], recall, atol=1e-6)  # IoU75 = recall
+    np.testing.assert_allclose(m.pose_ap[has_gt], 1.0)  # gated: only detected pairs count
+    f0 = frames[0]
+    assert f0.name == "results_test_0000.pkl" and f0.color().shape == (120, 160, 3)
+
+
+def test_nocs_detection_frames_with_gt_outputs_are_perfect(tmp_path):
+    from compose_jax.data.nocs import NocsDataset
+    from compose_jax.data.nocs_writer import export_nocs
+
+    src = ProceduralDataset(split="test", intrinsics="real275", augment=False, **SMALL)
+    export_nocs(src, str(tmp_path), 2, source="real", split="test", with_detections=True)
+    ds = NocsDataset(str(tmp_path), "real", split="test", masks="mrcnn", num_points=64,
+                     num_model_points=128, crop_size=32, image_size=(120, 160))  # fmt: skip
+    frames = list(nocs_detection_frames(ds))
+    assert [f.name for f in frames] == ["results_test_scene_1_0000.pkl",
+                                        "results_test_scene_1_0001.pkl"]  # fmt: skip
+    pairs = []
+    for f in frames:
+        # the exported detections are the GT masks in GT order; all are large enough here
+        assert len(f.inputs) == len(f.gt["gt_class_ids"])
+        pairs.append((f, np.arange(len(f.inputs))))
+    m = _score(pairs)
+    has_gt = m.num_gt > 0
+    assert has_gt.any()
+    np.testing.assert_allclose(m.iou_ap[has_gt], 1.0)
+    np.testing.assert_allclose(m.pose_ap[has_gt], 1.0)
