@@ -5,17 +5,21 @@ Two sources:
   (score 1, like AG-Pose's HouseCat6D protocol), so every visible instance with more than 16 valid
   pixels gets a prediction and the others count as misses;
 - CAMERA25 / REAL275 (compose_jax.data.nocs.NocsDataset, masks="mrcnn"): the AG-Pose Mask R-CNN
-  results give the detections, classes and scores, and their pickles carry the GT.
+  results give the detections, classes and scores, and their pickles carry the GT;
+- HouseCat6D (compose_jax.data.housecat.HouseCat6DDataset): GT masks, score 1 (AG-Pose).
 """
 
 from __future__ import annotations
 
+import functools
+import os
 from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from compose_jax.data import ProceduralDataset, mask_bbox
+from compose_jax.data.nocs_io import read_color
 
 
 class Frame(NamedTuple):
@@ -107,6 +111,38 @@ def nocs_detection_frames(ds, num_frames: int | None = None) -> Iterator[Frame]:
         yield Frame(f"results_{split}_{scene}_{image}.pkl", gt, inputs, None, _k_matrix(*ds.k))
 
 
+def housecat_frames(ds, num_frames: int | None = None) -> Iterator[Frame]:
+    """Frames of a HouseCat6DDataset with GT masks as detections (AG-Pose protocol, score 1)."""
+    n = ds.num_items if num_frames is None else min(num_frames, ds.num_items)
+    for index in range(n):
+        fr = ds.read_frame(index)
+        samples, _ = ds.load_item(index)
+        lab = fr["labels"]
+        sizes = np.asarray(lab["gt_scales"], np.float64).reshape(-1, 3)
+        scales = np.linalg.norm(sizes, axis=1)
+        num_gt = len(lab["class_ids"])
+        gt = {
+            "gt_class_ids": np.asarray(lab["class_ids"], np.int32).reshape(-1),
+            "gt_RTs": np.array([sim_rt(r, t, s) for r, t, s in
+                                zip(lab["rotations"], lab["translations"], scales)]).reshape(-1, 4, 4),
+            "gt_scales": (sizes / scales[:, None]).reshape(-1, 3),
+            "gt_handle_visibility": np.ones(num_gt, np.int32),  # HouseCat6D: forced to 1
+            "gt_bboxes": np.asarray(lab.get("bboxes", np.zeros((num_gt, 4)))).reshape(-1, 4),
+        }  # fmt: skip
+        trans = np.asarray(lab["translations"], np.float32)
+        inputs = []
+        for smp in samples:
+            rows = np.nonzero(np.all(trans == smp["translation"], axis=1)
+                              & (gt["gt_class_ids"] == int(smp["category"]) + 1))[0]  # fmt: skip
+            if len(rows) == 0:
+                raise ValueError(f"{fr['label_path']}: a sample matches no labelled instance")
+            inputs.append(dict(smp, score=np.float32(1.0), gt_index=int(rows[0])))
+        scene, name = ds.frames[index]
+        color = functools.partial(read_color, os.path.join(scene, "rgb", f"{name}.png"))
+        yield Frame(f"results_{os.path.basename(scene)}_{name}.pkl", gt, inputs, color,
+                    _k_matrix(*fr["k"]))  # fmt: skip
+
+
 def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int) -> Iterator[Frame]:
     """The test frames of `data_cfg.dataset` with OccAug fraction `occlusion`."""
     common = dict(num_points=model_cfg.num_points, crop_size=model_cfg.image_size,
@@ -123,7 +159,12 @@ def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int) -> It
         split = "val" if source == "camera" else "test"
         ds = NocsDataset(root=data_cfg.root, source=source, split=split, masks="mrcnn", **common)
         return nocs_detection_frames(ds, num_frames)
+    if data_cfg.dataset == "housecat6d":
+        from compose_jax.data.housecat import HouseCat6DDataset
+
+        return housecat_frames(HouseCat6DDataset(root=data_cfg.root, split="test", **common),
+                               num_frames)  # fmt: skip
     raise ValueError(
         f"config.data.dataset={data_cfg.dataset!r}: checkpoint evaluation supports procedural, "
-        "camera25 and real275 (score other tools' pickles with --results)"
+        "camera25, real275 and housecat6d (score other tools' pickles with --results)"
     )

@@ -59,11 +59,9 @@ def _example(frame: Frame, x: dict, out: dict, i: int) -> dict[str, Any]:
 def run_pass(predictor, frames, results_dir: str, *, preset: str, iou_mode: str, tie_order: str,
              num_examples: int = 0, progress: bool = False):  # fmt: skip
     """Predicts every frame, writes its pickle, and returns (NocsMetrics, CompletionMetrics, examples)."""
-    from compose_jax.data import CATEGORIES
-
     os.makedirs(results_dir, exist_ok=True)
     nocs = NocsEvaluator(preset, iou_mode=iou_mode, tie_order=tie_order)
-    completion = CompletionEvaluator(CATEGORIES)
+    completion = CompletionEvaluator(nocs.preset.class_names)
     examples: list[dict[str, Any]] = []
     if progress:
         from tqdm import tqdm
@@ -89,7 +87,7 @@ def run_pass(predictor, frames, results_dir: str, *, preset: str, iou_mode: str,
 
 def evaluate_checkpoint(
     workdir: str, *, config=None, step: int | None = None, out_dir: str | None = None,
-    num_frames: int = 100, occlusion: float = 0.25, preset: str = "dpdn",
+    num_frames: int = 100, occlusion: float = 0.25, preset: str | None = None,
     iou_mode: str = "legacy", tie_order: str = "stable", batch_size: int = 8,
     num_examples: int = 4, speed: bool = False, progress: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
@@ -102,8 +100,9 @@ def evaluate_checkpoint(
       out_dir: default `workdir/eval_<step>`.
       num_frames: test frames (procedural; a cap for the real datasets).
       occlusion: OccAug mask fraction for the second pass (the paper: 0.25); 0 skips it.
-      preset, iou_mode, tie_order: see `NocsEvaluator` (tie order "stable" by default here: the
-        procedural detections all have score 1).
+      preset, iou_mode, tie_order: see `NocsEvaluator`; preset None picks "housecat6d" for
+        HouseCat6D and "dpdn" otherwise; tie order "stable" by default here (GT-mask detections
+        all have score 1).
       batch_size: padded inference batch.
       num_examples: instances in the example sheet.
       speed: also time the network at batch 1 and `batch_size` (see `speed.measure_speed`).
@@ -119,6 +118,8 @@ def evaluate_checkpoint(
     mcfg = model_config(run_config)
     data_cfg = (config if config is not None else run_config).data
     step = step if step is not None else _latest_step(workdir)
+    if preset is None:
+        preset = "housecat6d" if data_cfg.dataset == "housecat6d" else "dpdn"
     out_dir = out_dir or os.path.join(workdir, f"eval_{step}")
     os.makedirs(out_dir, exist_ok=True)
     predictor = Predictor(model, use_rgb=mcfg.use_rgb, batch_size=batch_size)

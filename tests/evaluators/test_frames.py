@@ -66,3 +66,73 @@ def test_nocs_detection_frames_with_gt_outputs_are_perfect(tmp_path):
     assert has_gt.any()
     np.testing.assert_allclose(m.iou_ap[has_gt], 1.0)
     np.testing.assert_allclose(m.pose_ap[has_gt], 1.0)
+
+
+_TO_HOUSECAT = {0: 2, 1: 4, 2: 1, 3: 3, 4: 1, 5: 4}  # NOCS category -> HouseCat6D id (1-based)
+
+
+def _write_housecat_scene(root, ds, frames):
+    """A HouseCat6D test scene (rgb, depth, instance, labels, meta, intrinsics, meshes)."""
+    import os
+    import pickle
+
+    from compose_jax.data import HOUSECAT_CATEGORIES
+    from compose_jax.data.nocs_io import write_png
+
+    d = os.path.join(root, "test_scene1")
+    os.makedirs(os.path.join(d, "labels"), exist_ok=True)
+    fx, fy, cx, cy = ds.k
+    np.savetxt(os.path.join(d, "intrinsics.txt"), [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    meta = []
+    for n in frames:
+        fr, name = ds.frame(n, with_color=True), f"{n:06d}"
+        write_png(os.path.join(d, "rgb", name + ".png"), fr.color)
+        write_png(
+            os.path.join(d, "depth", name + ".png"), np.round(fr.depth * 1000).astype(np.uint16)
+        )
+        ids = [10 * n + i.mask_id for i in fr.instances]
+        inst = np.zeros(fr.mask.shape, np.uint8)
+        for i, iid in zip(fr.instances, ids):
+            inst[fr.mask == i.mask_id] = iid
+        write_png(os.path.join(d, "instance", name + ".png"), np.repeat(inst[..., None], 3, -1))
+        cls = [_TO_HOUSECAT[i.category] for i in fr.instances]
+        labels = {"class_ids": np.array(cls), "instance_ids": ids,
+                  "rotations": np.array([i.rotation for i in fr.instances]),
+                  "translations": np.array([i.translation for i in fr.instances]),
+                  "gt_scales": np.array([i.size for i in fr.instances])}  # fmt: skip
+        with open(os.path.join(d, "labels", name + "_label.pkl"), "wb") as f:
+            pickle.dump(labels, f)
+        for i, iid, c in zip(fr.instances, ids, cls):
+            folder = os.path.join(root, "obj_models_small_size_final", HOUSECAT_CATEGORIES[c - 1])
+            os.makedirs(folder, exist_ok=True)
+            mesh = i.shape.mesh.copy()
+            mesh.apply_scale(i.scale)
+            mesh.export(os.path.join(folder, f"m{iid}.obj"))
+            meta.append(f"{iid} {c} m{iid}\n")
+    with open(os.path.join(d, "meta.txt"), "w") as f:
+        f.writelines(meta)
+
+
+def test_housecat_frames_with_gt_outputs(tmp_path):
+    from compose_jax.data.housecat import HouseCat6DDataset
+    from compose_jax.evaluators._frames import housecat_frames
+
+    src = ProceduralDataset(split="test", augment=False, depth_noise=False, **SMALL)
+    _write_housecat_scene(str(tmp_path), src, [0, 1])
+    ds = HouseCat6DDataset(str(tmp_path), split="test", num_points=64, num_model_points=128,
+                           crop_size=32, image_size=(120, 160))  # fmt: skip
+    frames = list(housecat_frames(ds))
+    assert [f.name for f in frames] == ["results_test_scene1_000000.pkl",
+                                        "results_test_scene1_000001.pkl"]  # fmt: skip
+    assert frames[0].color().shape == (120, 160, 3)
+    ev = NocsEvaluator("housecat6d", tie_order="stable", curves=False)
+    for f in frames:
+        rows = np.array([x["gt_index"] for x in f.inputs], int)
+        ev.add(frame_result(f, _gt_outputs(f, rows)))
+    m = ev.compute()
+    assert len(m.class_names) == 10 and m.num_gt.sum() == sum(
+        len(f.gt["gt_class_ids"]) for f in frames
+    )
+    gated = m.num_gated > 0
+    assert gated.any()
+    np.testing.assert_allclose(m.pose_ap[gated], 1.0)
