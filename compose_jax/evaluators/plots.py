@@ -15,7 +15,7 @@ import numpy as np  # noqa: E402
 from compose_jax.evaluators._boxes import CORNER_SIGNS  # noqa: E402
 from compose_jax.evaluators._metrics import NocsMetrics  # noqa: E402
 
-_AXES = {"iou": ("3-D IoU threshold", 100.0), "rotation": ("rotation error (°)", 1.0),
+_AXES = {"iou": ("3-D IoU threshold (%)", 100.0), "rotation": ("rotation error (°)", 1.0),
          "translation": ("translation error (cm)", 1.0)}  # fmt: skip
 # Edges between corners that differ in exactly one sign (the 12 box edges).
 _EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8)
