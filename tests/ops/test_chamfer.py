@@ -101,7 +101,7 @@ def test_check_grads_float64(squared):
         x, y = rng.normal(size=(2, 7, 3)), rng.normal(size=(2, 5, 3))
         fn = functools.partial(ops.chamfer_distance, squared=squared, block_size=3)
         check_grads(
-            lambda a, b: fn(a, b).distance,
+            jax.jit(lambda a, b: fn(a, b).distance),
             (x, y),
             order=1,
             modes=("fwd", "rev"),

@@ -213,7 +213,9 @@ def test_three_nn_interpolate_check_grads_float64():
         fn = functools.partial(
             ops.three_nn_interpolate, known_mask=jnp.asarray(rng.random((2, 5)) < 0.8)
         )
-        check_grads(fn, (u, k, f), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+        check_grads(
+            jax.jit(fn), (u, k, f), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5
+        )
 
 
 # --- errors ----------------------------------------------------------------------------------
