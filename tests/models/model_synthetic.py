@@ -41,7 +41,7 @@ def make_batch(
         k: []
         for k in ("points", "rotation", "translation", "size", "scale", "model_points", "model_obs")
     }
-    for i in range(num_examples):
+    for _ in range(num_examples):
         extents = rng.uniform(0.3, 1.0, size=3)
         extents /= np.linalg.norm(extents)  # unit bbox diagonal (NOCS)
         rot = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()

@@ -10,13 +10,14 @@ import optax
 from compose_jax import ops
 
 STEPS = 300
+LR = 6e-3  # peak of a cosine decay to 0; at 3e-3 one box ended at ~7 deg after 300 steps
 
 
 def test_adam_on_fixed_batch_reduces_loss_10x_and_recovers_pose(
     grad_fn, eval_forward, tiny_split, tiny_batch
 ):
     _, params, rest = tiny_split
-    tx = optax.adam(optax.cosine_decay_schedule(3e-3, STEPS))
+    tx = optax.adam(optax.cosine_decay_schedule(LR, STEPS))
     opt = tx.init(params)
 
     @jax.jit
