@@ -204,6 +204,16 @@ def run_training(
     Returns:
       The final TrainState (at `num_steps`, or where a signal stopped it).
     """
+    for name, value, low in (
+        ("num_steps", num_steps, 0),
+        ("log_every", log_every, 1),
+        ("eval_every", eval_every, 0),
+        ("eval_batches", eval_batches, 0),
+        ("max_nonfinite_streak", max_nonfinite_streak, 1),
+        ("plot_every", plot_every, 0),
+    ):
+        if int(value) != value or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     loop = _Loop(state, train_iter, checkpointer, workdir, num_steps, progress)
     evaluate = functools.partial(loop.evaluate, eval_step, make_val_iter, place_batch, eval_batches)
     try:

@@ -140,3 +140,18 @@ def test_nonfinite_streak_stops_and_keeps_last_good_checkpoint(tmp_path):
 def optimizer():
     schedule = make_schedule(learning_rate=1e-2, total_steps=TOTAL, warmup_steps=2)
     return make_optimizer(schedule, grad_clip_norm=1.0)
+
+
+def test_bad_loop_arguments_raise(tmp_path):
+    with pytest.raises(ValueError, match="log_every must be an integer >= 1, got 0"):
+        run_training(
+            state=None,
+            train_step=None,
+            train_iter=None,
+            place_batch=None,
+            workdir=str(tmp_path),
+            num_steps=4,
+            checkpointer=None,
+            config_dict={},
+            log_every=0,
+        )

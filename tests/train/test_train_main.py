@@ -108,3 +108,9 @@ def test_bin_train_sigterm_then_same_command_resumes_exactly(trained, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), b)
     for a, b in zip(jax.tree.leaves(rest), jax.tree.leaves(reference.rest)):
         np.testing.assert_array_equal(np.asarray(a), b)
+
+
+def test_batch_not_divisible_by_devices_is_a_clear_error():
+    config = parse(ARGS + ["--config.num_devices=2", "--config.data.batch_size=3"])
+    with pytest.raises(ValueError, match="batch_size=3 is not divisible by the 2 devices"):
+        train.build_trainer(config)
