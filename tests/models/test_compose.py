@@ -12,6 +12,7 @@ from flax import nnx
 
 from compose_jax import models
 from compose_jax.models.compose import _size
+from compose_jax.ops import umeyama
 
 
 def test_depth_forward_shapes_and_structure(eval_forward, tiny_split, tiny_batch, tiny_cfg):
@@ -78,7 +79,7 @@ def test_size_sources(eval_forward, tiny_split, tiny_batch):
     canon = np.einsum("bij,bni->bnj", r, np.asarray(out.p_com, np.float64) - t[:, None])
     np.testing.assert_allclose(out.size, canon.max(1) - canon.min(1), atol=1e-5)
     o = np.asarray(out.o_kpt, np.float64)
-    sim = models.compose.umeyama(out.o_kpt, out.p_kpt)
+    sim = umeyama(out.o_kpt, out.p_kpt)
     nocs_size = _size("nocs", sim, out.p_com, out.o_kpt)
     np.testing.assert_allclose(nocs_size, s[:, None] * (o.max(1) - o.min(1)), rtol=1e-4)
     assert not np.allclose(nocs_size, out.size, rtol=1e-2)
