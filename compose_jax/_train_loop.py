@@ -195,7 +195,7 @@ def run_training(
 
     Each step: next host batch -> `place_batch` (device, sharded) -> `train_step`. Every
     `log_every` steps the window's mean metrics go to metrics.jsonl with steps/s and step time
-    (the PNG is redrawn every `plot_every` rows); every `eval_every` steps and at the end
+    (the PNG is redrawn every `plot_every` rows); every `eval_every` steps (from step 0) and at the end
     `eval_step` runs over `make_val_iter()` (outputs: per-batch sums plus a `count`; at most
     `eval_batches` batches, 0 = all); checkpoints follow `checkpointer.save_every`, plus one at the
     end or on SIGTERM/SIGINT. After `max_nonfinite_streak` skipped steps in a row it raises
@@ -218,6 +218,8 @@ def run_training(
     evaluate = functools.partial(loop.evaluate, eval_step, make_val_iter, place_batch, eval_batches)
     try:
         with stop_on_signals() as stop:
+            if eval_every and loop.step == 0:
+                evaluate()  # the untrained baseline, so the curve shows what was learned
             while loop.step < num_steps and not stop:
                 t0 = time.perf_counter()
                 loop.state, metrics = train_step(loop.state, place_batch(next(train_iter)))

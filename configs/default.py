@@ -19,7 +19,7 @@ def get_config(arg=None):
     c.data.dataset = "procedural"
     c.data.batch_size = 8
     c.data.num_workers = 1
-    c.data.val_frames = 8
+    c.data.val_frames = 16
     # two objects per scene keep mutual occlusion and halve the rendering; with 3+ objects
     # compose_jax.data.scenes._place (as of 773caaa) can put a None placement before another
     # object and crash on it (about 1 frame in 150 at seed 0: frames 199 and 255)

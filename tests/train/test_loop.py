@@ -119,8 +119,9 @@ def test_logs_plots_and_retention(tmp_path):
         "step_time_s",
         "steps_per_s",
     } <= set(tr[0])
-    assert [r["step"] for r in val] == [6, 12] and val[0]["examples"] == 2 * B
-    assert rows[0]["split"] == "train" and "first_step_s" in rows[0]
+    assert [r["step"] for r in val] == [0, 6, 12] and val[0]["examples"] == 2 * B
+    assert val[0]["loss"] > val[-1]["loss"]
+    assert "first_step_s" in [r for r in rows if r["split"] == "train"][0]
     png = open(os.path.join(wd, "training_curves.png"), "rb").read(8)
     assert png.startswith(b"\x89PNG")
 
