@@ -195,8 +195,8 @@ def run_training(
 
     Each step: next host batch -> `place_batch` (device, sharded) -> `train_step`. Every
     `log_every` steps the window's mean metrics go to metrics.jsonl with steps/s and step time
-    (the PNG is redrawn every `plot_every` rows); every `eval_every` steps (from step 0) and at the end
-    `eval_step` runs over `make_val_iter()` (outputs: per-batch sums plus a `count`; at most
+    (the PNG is redrawn every `plot_every` rows); every `eval_every` steps (from step 0) and at
+    the end `eval_step` runs over `make_val_iter()` (outputs: per-batch sums plus a `count`; at most
     `eval_batches` batches, 0 = all); checkpoints follow `checkpointer.save_every`, plus one at the
     end or on SIGTERM/SIGINT. After `max_nonfinite_streak` skipped steps in a row it raises
     NonFiniteLossError without saving, so the newest checkpoint on disk is the last good one.
