@@ -185,8 +185,14 @@ def build_trainer(config: ml_collections.ConfigDict) -> Trainer:
     state = replicate(state, mesh)
     symmetric = tuple(config.data.symmetric_categories)
     kwargs = dict(loss_kwargs(mcfg), symmetric_categories=symmetric)
-    train_step = make_train_step(graphdef, tx, functools.partial(_loss_fn, kwargs=kwargs),
-                                 schedule, seed=config.seed, mesh=mesh)
+    train_step = make_train_step(
+        graphdef,
+        tx,
+        functools.partial(_loss_fn, kwargs=kwargs),
+        schedule,
+        seed=config.seed,
+        mesh=mesh,
+    )
     eval_fn = functools.partial(_eval_fn, kwargs=kwargs, symmetric=symmetric)
     eval_step = make_eval_step(graphdef, eval_fn, mesh=mesh)
     return Trainer(mesh, graphdef, state, train_step, eval_step)
@@ -210,16 +216,26 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
     write_config_json(config_dict, workdir)
     train_iter, make_val_iter = make_iterators(config, model_config(config))
     t = config.train
-    with Checkpointer(os.path.join(workdir, "checkpoints"), save_every=t.checkpoint_every,
-                      keep=t.keep_checkpoints) as ckpt:
+    with Checkpointer(
+        os.path.join(workdir, "checkpoints"), save_every=t.checkpoint_every, keep=t.keep_checkpoints
+    ) as ckpt:
         try:
             return run_training(
-                state=trainer.state, train_step=trainer.train_step, train_iter=train_iter,
-                place_batch=functools.partial(shard_batch, mesh=trainer.mesh), workdir=workdir,
-                num_steps=t.num_steps, checkpointer=ckpt, config_dict=config_dict,
-                eval_step=trainer.eval_step, make_val_iter=make_val_iter,
-                log_every=t.log_every, eval_every=t.eval_every, eval_batches=t.eval_batches,
-                max_nonfinite_streak=t.max_nonfinite_streak, plot_every=t.plot_every,
+                state=trainer.state,
+                train_step=trainer.train_step,
+                train_iter=train_iter,
+                place_batch=functools.partial(shard_batch, mesh=trainer.mesh),
+                workdir=workdir,
+                num_steps=t.num_steps,
+                checkpointer=ckpt,
+                config_dict=config_dict,
+                eval_step=trainer.eval_step,
+                make_val_iter=make_val_iter,
+                log_every=t.log_every,
+                eval_every=t.eval_every,
+                eval_batches=t.eval_batches,
+                max_nonfinite_streak=t.max_nonfinite_streak,
+                plot_every=t.plot_every,
                 progress=t.progress,
             )
         finally:
