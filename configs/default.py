@@ -20,9 +20,7 @@ def get_config(arg=None):
     c.data.batch_size = 8
     c.data.num_workers = 1
     c.data.val_frames = 16
-    # two objects per scene keep mutual occlusion and halve the rendering; with 3+ objects
-    # compose_jax.data.scenes._place (as of 773caaa) can put a None placement before another
-    # object and crash on it (about 1 frame in 150 at seed 0: frames 199 and 255)
+    # two objects per scene keep mutual occlusion and halve the rendering cost of the demo
     c.data.max_objects = 2
     c.optim.warmup_steps = 20
     c.train.num_steps = 200

@@ -117,7 +117,8 @@ def _place(rng, shapes, scales):
         radius = 0.5 * scale * np.hypot(shape.extents[0], shape.extents[2])
         for _ in range(30):
             p = rng.uniform(-0.3, 0.3, 2)
-            if all(np.hypot(*(p - q)) > radius + r + 0.01 for q, r in placed):
+            others = (spot for spot in placed if spot is not None)
+            if all(np.hypot(*(p - q)) > radius + r + 0.01 for q, r in others):
                 placed.append((p, radius))
                 break
         else:

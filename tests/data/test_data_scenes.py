@@ -207,3 +207,23 @@ def test_colours_informative_not_trivial():
     laptop, can = saturation(4), saturation(3)
     assert np.median(laptop) < 0.3 < np.median(can)  # palettes make colour informative
     assert laptop.max() > 0.4  # but not a giveaway: some laptops get random colours
+
+
+def test_place_skips_objects_that_do_not_fit_and_keeps_going():
+    """Regression: an object that found no spot used to crash the placement of the next one
+    (frames 199 and 255 of the seed-0 train stream with 4 objects)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from compose_jax.data.scenes import _place
+
+    big = SimpleNamespace(extents=np.array([1.0, 0.5, 1.0]))
+    small = SimpleNamespace(extents=np.array([0.05, 0.05, 0.05]))
+    rng = np.random.default_rng(0)
+    placed = _place(rng, [big, big, small], [0.6, 0.6, 0.1])
+    assert placed[0] is not None and placed[1] is None  # radii 0.42 m: centres > 0.86 m apart cannot fit in the 0.6 m square
+    assert placed[2] is not None
+    p0, r0 = placed[0]
+    p2, r2 = placed[2]
+    assert np.hypot(*(p0 - p2)) > r0 + r2 + 0.01
