@@ -141,6 +141,9 @@ class _Loop:
         row = {k: float(np.mean([m[k] for m in self.window])) for k in self.window[0]}
         row["steps_per_s"] = len(self.window) / max(elapsed, 1e-9)
         row["nonfinite_total"] = int(jax.device_get(self.state.nonfinite_total))
+        skipped = getattr(self.train_iter, "skipped_instances", None)
+        if skipped is not None:  # instances with <= 16 valid pixels / broken frames, cumulative
+            row["skipped_instances"] = int(skipped)
         self.writer.write("train", self.step, row)
         if self.bar is not None:
             self.bar.set_postfix(loss=f"{row['loss']:.4g}", refresh=False)

@@ -34,31 +34,12 @@ def _runlocal_config():
 
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
-    """A runlocal checkpoint at step 2 in the layout `bin/train` writes.
+    """A runlocal checkpoint trained for 2 steps by `train_and_evaluate`, as `bin/train` writes it."""
+    from compose_jax.train import train_and_evaluate
 
-    By default the state is the initialised model saved through the training package's own
-    state and checkpoint code (compiling the train step would cost 40-150 s of the test budget;
-    tests/train covers train_and_evaluate). COMPOSE_JAX_E2E_TRAIN=1 trains it for real instead.
-    """
-    config = _runlocal_config()
     wd = str(tmp_path_factory.mktemp("tiny_run"))
-    if os.environ.get("COMPOSE_JAX_E2E_TRAIN") == "1":
-        from compose_jax.train import train_and_evaluate
-
-        train_and_evaluate(config, wd)
-        return wd
-    from flax import nnx
-
-    from compose_jax._train_config import model_config
-    from compose_jax._train_state import create_train_state, state_to_tree
-    from compose_jax.checkpoint import Checkpointer
-    from compose_jax.models import create_model
-    from compose_jax.train import make_optimizer_from_config
-
-    tx, _ = make_optimizer_from_config(config)
-    _, state = create_train_state(create_model(model_config(config), nnx.Rngs(config.seed)), tx)
-    with Checkpointer(os.path.join(wd, "checkpoints"), save_every=1) as ckpt:
-        ckpt.save(2, state_to_tree(state), config=json.loads(config.to_json()), force=True)
+    state = train_and_evaluate(_runlocal_config(), wd)
+    assert int(state.step) == 2
     return wd
 
 

@@ -63,6 +63,8 @@ def test_run_writes_everything_and_loads(trained):
         train_rows[0]
     )
     assert {"rot_err_deg", "trans_err_cm", "acc_5deg_2cm", "cd_x1e3"} <= set(val[0])
+    counts = [r["skipped_instances"] for r in train_rows]  # data-side skips, cumulative
+    assert all(isinstance(c, int) and c >= 0 for c in counts) and counts == sorted(counts)
     assert all(np.isfinite(r["loss"]) for r in train_rows)
     assert os.path.getsize(os.path.join(workdir, "training_curves.png")) > 1000
 
