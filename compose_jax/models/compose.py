@@ -43,7 +43,9 @@ class ComPoseOutput(NamedTuple):
     o_kpt: jax.Array  # (B, M, 3) predicted NOCS of the keypoints
     rotation: jax.Array  # (B, 3, 3)
     translation: jax.Array  # (B, 3)
-    scale: jax.Array  # (B,) NOCS -> camera scale s of the Umeyama fit (= ||size|| once NOCS is learnt)
+    scale: (
+        jax.Array
+    )  # (B,) NOCS -> camera scale s of the Umeyama fit (= ||size|| once NOCS is learnt)
     size: jax.Array  # (B, 3) metric extents
     centroid: jax.Array  # (B, 3) mean of the input points
 

@@ -222,7 +222,9 @@ def test_place_skips_objects_that_do_not_fit_and_keeps_going():
     small = SimpleNamespace(extents=np.array([0.05, 0.05, 0.05]))
     rng = np.random.default_rng(0)
     placed = _place(rng, [big, big, small], [0.6, 0.6, 0.1])
-    assert placed[0] is not None and placed[1] is None  # radii 0.42 m: centres > 0.86 m apart cannot fit in the 0.6 m square
+    assert (
+        placed[0] is not None and placed[1] is None
+    )  # radii 0.42 m: centres > 0.86 m apart cannot fit in the 0.6 m square
     assert placed[2] is not None
     p0, r0 = placed[0]
     p2, r2 = placed[2]
