@@ -49,7 +49,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         ):
             return super().find_class(module, name)
         raise UnsafePickleError(
-            f"{self._source}: refusing to load global {module}.{name}; dataset pickles may only "
+            f"{self._source}: refusing to load global {module}.{name}; dataset and result pickles may only "
             "hold numpy arrays, numpy scalars and plain containers"
         )
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from compose_jax.evaluators._safe_pickle import safe_load
+from compose_jax.data.safe_pickle import safe_load
 
 _REQUIRED = ("gt_class_ids", "gt_RTs", "gt_scales", "pred_class_ids", "pred_RTs", "pred_scales",
              "pred_scores")  # fmt: skip
@@ -119,8 +119,7 @@ def read_result_pickle(path: str | os.PathLike) -> list[dict[str, np.ndarray]]:
     Returns:
       list of normalised result dicts (a file may hold one dict or a list of them).
     """
-    with open(path, "rb") as f:
-        data = safe_load(f.read())
+    data = safe_load(path)  # the project's one restricted unpickler (numpy + plain containers)
     items = data if isinstance(data, list | tuple) else [data]
     for item in items:
         if not isinstance(item, Mapping):
