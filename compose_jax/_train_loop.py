@@ -165,6 +165,12 @@ class _Loop:
             return
         t0 = time.perf_counter()
         scalars = _validate(eval_step, self.state, make_val_iter, place_batch, eval_batches)
+        if not scalars["examples"]:
+            log.warning(
+                "validation at step %d saw no complete batch (the last partial batch is dropped): "
+                "raise data.val_frames or lower data.batch_size",
+                self.step,
+            )
         self.writer.write("val", self.step, scalars | {"eval_time_s": time.perf_counter() - t0})
         plot_curves(self.writer.path, self.png)
         if self.bar is not None:
