@@ -27,7 +27,13 @@ from compose_jax.data.nocs_writer import export_camera25, export_nocs
 from compose_jax.data.pipeline import BatchIterator, collate
 from compose_jax.data.procedural import ProceduralDataset
 from compose_jax.data.safe_pickle import UnsafePickleError, safe_load, safe_loads
-from compose_jax.data.sample import crop_window, extract_points, make_sample, mask_bbox
+from compose_jax.data.sample import (
+    crop_window,
+    extract_instance,
+    extract_points,
+    make_sample,
+    mask_bbox,
+)
 from compose_jax.data.shapes import make_shape, sample_model_points, shape_instance_id
 from compose_jax.data.shards import ShardDataset, write_shards
 
@@ -58,6 +64,7 @@ __all__ = [
     "augment_sample",
     "collate",
     "crop_window",
+    "extract_instance",
     "extract_points",
     "jitter_colour",
     "make_sample",

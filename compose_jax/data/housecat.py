@@ -21,10 +21,10 @@ import trimesh
 
 from compose_jax.data import nocs_io
 from compose_jax.data._constants import HOUSECAT_CATEGORIES, HOUSECAT_IMAGE_SIZE
-from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.augment import augment_sample
 from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.safe_pickle import require_keys, safe_load
-from compose_jax.data.sample import extract_points, make_sample
+from compose_jax.data.sample import extract_instance, make_sample
 from compose_jax.data.shapes import farthest_point_sampling
 
 LOG = logging.getLogger(__name__)
@@ -154,13 +154,12 @@ class HouseCat6DDataset:
             if not 0 <= cls < len(HOUSECAT_CATEGORIES):
                 raise ValueError(f"{fr['label_path']}: class_ids: expected 1..10, got {cls + 1}")
             mask = fr["mask"] == int(inst_id)
-            if self.occlusion > 0:
-                mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(
+            ext = extract_instance(
                 fr["depth"],
                 mask,
                 fr["k"],
                 rng,
+                occlusion=self.occlusion,
                 num_points=self.num_points,
                 crop_size=self.crop_size,
                 color=fr["color"],

@@ -17,11 +17,11 @@ import numpy as np
 
 from compose_jax.data import nocs_io
 from compose_jax.data._constants import MUG_ID, NOCS_IMAGE_SIZE, resolve_intrinsics
-from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.augment import augment_sample
 from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.model_check import check_model_points, mug_shift_x
 from compose_jax.data.safe_pickle import require_keys, safe_load
-from compose_jax.data.sample import backproject, extract_points, make_sample
+from compose_jax.data.sample import backproject, extract_instance, make_sample
 
 LOG = logging.getLogger(__name__)
 LABEL_KEYS = ("class_ids", "bboxes", "rotations", "translations", "instance_ids", "model_list")
@@ -221,13 +221,12 @@ class NocsDataset:
         for j, inst_id in enumerate(labels["instance_ids"]):
             category = int(labels["class_ids"][j]) - 1
             mask = fr["mask"] == int(inst_id)
-            if self.occlusion > 0:
-                mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(
+            ext = extract_instance(
                 fr["depth"],
                 mask,
                 self.k,
                 rng,
+                occlusion=self.occlusion,
                 num_points=self.num_points,
                 crop_size=self.crop_size,
                 color=fr["color"],
@@ -325,13 +324,12 @@ class NocsDataset:
         out = []
         for j, cls in enumerate(result["pred_class_ids"]):
             mask = np.asarray(result["pred_masks"][..., j], bool)
-            if self.occlusion > 0:
-                mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(
+            ext = extract_instance(
                 fr["depth"],
                 mask,
                 self.k,
                 rng,
+                occlusion=self.occlusion,
                 num_points=self.num_points,
                 crop_size=self.crop_size,
                 color=fr["color"],

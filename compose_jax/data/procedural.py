@@ -14,9 +14,9 @@ import functools
 import numpy as np
 
 from compose_jax.data._constants import SPLITS, resolve_intrinsics
-from compose_jax.data.augment import augment_sample, occlude_mask
+from compose_jax.data.augment import augment_sample
 from compose_jax.data.depth_fill import fill_depth_holes
-from compose_jax.data.sample import extract_points, make_sample
+from compose_jax.data.sample import extract_instance, make_sample
 from compose_jax.data.scenes import cached_shape, make_scene
 from compose_jax.data.shapes import sample_model_points
 
@@ -127,13 +127,12 @@ class ProceduralDataset:
         depth = fill_depth_holes(frame.depth) if self.fill_holes else frame.depth
         for inst in frame.instances:
             mask = frame.mask == inst.mask_id
-            if self.occlusion > 0:
-                mask = occlude_mask(mask, rng, fraction=self.occlusion)
-            ext = extract_points(
+            ext = extract_instance(
                 depth,
                 mask,
                 frame.intrinsics,
                 rng,
+                occlusion=self.occlusion,
                 num_points=self.num_points,
                 crop_size=self.crop_size,
                 color=frame.color if self.with_rgb else None,

@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image
 
 from compose_jax.data._constants import IMAGENET_MEAN, IMAGENET_STD, MIN_VALID_PIXELS
+from compose_jax.data.augment import occlude_mask
 
 
 def mask_bbox(mask):
@@ -140,3 +141,24 @@ def make_sample(extracted, *, category, rotation, translation, size, model_point
         bbox=np.asarray(extracted["bbox"], np.int32),
     )
     return sample
+
+
+def extract_instance(
+    depth, inst_mask, intrinsics, rng, *, occlusion, num_points, crop_size=None, color=None
+):
+    """`extract_points` after the optional OccAug edge occlusion of the instance mask.
+
+    Every dataset (procedural, NOCS, HouseCat6D) samples its instances through this, so that
+    OccAug is applied the same way, before the points are drawn (the paper's occlusion test).
+
+    Args:
+      occlusion: fraction of the mask removed from a random edge (0 = off), see `occlude_mask`.
+      The other arguments are those of `extract_points`.
+    Returns:
+      What `extract_points` returns (None when too few valid pixels remain).
+    """
+    if occlusion > 0:
+        inst_mask = occlude_mask(inst_mask, rng, fraction=occlusion)
+    return extract_points(
+        depth, inst_mask, intrinsics, rng, num_points=num_points, crop_size=crop_size, color=color
+    )
