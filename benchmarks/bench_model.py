@@ -3,12 +3,19 @@
   bin/bench model                          # B=24, N=1024, depth-only D=128 and RGB-D D=256
   python benchmarks/bench_model.py --reps 3 --settings depth128
   python benchmarks/bench_model.py --batch 4 --settings depth128 --reps 2   # quick look
+  bin/bench model --settings depth128 --breakdown   # + per-stage forward/backward profile
 
 For each setting it prints the median of ``--reps`` timed calls (after one warm-up/compile call) of
 the jitted eval forward and of the jitted train step (forward, losses, backward, Adam), instances/s,
 the XLA cost-analysis FLOPs per instance, and the achieved fraction of this machine's float32 matmul
 peak, measured in the same run (median GFLOP/s of a square float32 matmul). Each timing prints the
 machine load so noisy runs on shared machines are visible.
+
+``--breakdown`` adds, per setting, a per-stage table of the train step and of the inference
+forward from a real ``jax.profiler`` trace (``compose_jax.profiling``): each PointNet++ SA and FP
+level, the encoder's position embedding, attention and FFN, the completion module (coarse
+keypoints + selection, decoder, heads), the relation encoding (local, global), the NOCS head,
+Umeyama, the size read-out, each loss term and the optimizer update, forward and backward apart.
 """
 
 from __future__ import annotations
@@ -37,7 +44,33 @@ def _parse(argv):
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--matmul-size", type=int, default=0, help="0: 2048 on CPU, 8192 otherwise")
     p.add_argument("--skip-train", action="store_true")
+    p.add_argument("--breakdown", action="store_true", help="per-stage profile of each step")
     return p.parse_args(argv)
+
+
+# Rows of --breakdown: scope names set with jax.named_scope in the network, losses and step.
+STAGES = (
+    *(f"pointnet2/sa{i}" for i in range(1, 5)),
+    *(f"pointnet2/fp{i}" for i in range(1, 5)),
+    "image_branch",
+    "encoder",
+    "encoder/pe",
+    "encoder/attention",
+    "encoder/ffn",
+    "completion/coarse",
+    "completion/decoder",
+    "completion/heads",
+    "relation/local",
+    "relation/global",
+    "nocs_head",
+    "umeyama",
+    "size",
+    "loss/com",
+    "loss/score",
+    "loss/corr",
+    "loss/geo",
+    "optimizer",
+)
 
 
 def _load():
@@ -127,8 +160,10 @@ def bench_setting(name, args):
 
     def train_step(params, rest, opt, batch):
         (value, rest), grads = jax.value_and_grad(loss, has_aux=True)(params, rest, batch)
-        updates, opt = tx.update(grads, opt, params)
-        return optax.apply_updates(params, updates), rest, opt, value
+        with jax.named_scope("optimizer"):
+            updates, opt = tx.update(grads, opt, params)
+            params = optax.apply_updates(params, updates)
+        return params, rest, opt, value
 
     row = {"setting": name, "params": models.count_params(params)}
     jobs = [("infer", infer, (params, rest, batch))]
@@ -143,6 +178,17 @@ def bench_setting(name, args):
         row[f"{label}_flops"] = float(cost.get("flops", float("nan")))
         row[f"{label}_s"] = _median_time(lambda c=compiled, a=fargs: c(*a), args.reps)
         row[f"{label}_load"] = _load()
+        if args.breakdown:
+            from compose_jax import profiling
+
+            rows, info = profiling.profile_compiled(
+                compiled, fargs, stages=STAGES, reps=args.reps, warmup=0
+            )
+            row[f"{label}_breakdown"] = profiling.format_breakdown(
+                [r for r in rows if r.total_s > 0 or r.stage == "(other)"],
+                info,
+                title=f"\n**{name}, {label}, B={args.batch}** (load {_load()})\n",
+            )
         jnp.zeros(()).block_until_ready()
     return row
 
@@ -186,6 +232,9 @@ def main(argv=None):
                 f"{rate / peak:.1%} | {row[f'{label}_compile_s']:.1f} | {row[f'{label}_load']} |",
                 flush=True,
             )
+        for label in ("train", "infer"):
+            if f"{label}_breakdown" in row:
+                print(row[f"{label}_breakdown"], flush=True)
     return 0
 
 

@@ -88,10 +88,11 @@ def make_train_step(
             return jnp.mean(total), (_mean_terms(terms), new_rest)
 
         (loss, (terms, new_rest)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        grad_norm = optax.tree.norm(grads)
-        ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        updates, new_opt = tx.update(grads, state.opt_state, state.params)
-        new_params = optax.apply_updates(state.params, updates)
+        with jax.named_scope("optimizer"):
+            grad_norm = optax.tree.norm(grads)
+            ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+            updates, new_opt = tx.update(grads, state.opt_state, state.params)
+            new_params = optax.apply_updates(state.params, updates)
 
         def keep_if_bad(new, old):
             return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)

@@ -73,22 +73,33 @@ def compose_loss(
         )
     target = batch["model_obs"] if completion_target == "model" else batch["points"]
     w = LossWeights(*weights)
-    t = {
-        "com_miss": completion_loss(output.c_miss, target, squared=squared_chamfer),
-        "com_kpt": completion_loss(output.p_kpt, target, squared=squared_chamfer),
-        "com_dense": completion_loss(output.p_com, target, squared=squared_chamfer),
-    }
-    t["com"] = w.com_miss * t["com_miss"] + w.com_kpt * t["com_kpt"] + w.com_dense * t["com_dense"]
-    t["score"] = score_loss(output.scores, output.candidates, target, temperature=score_temperature)
-    o_gt = nocs_targets(
-        output.p_kpt,
-        batch["rotation"],
-        batch["translation"],
-        batch["scale"],
-        batch["category"],
-        symmetric_categories=symmetric_categories,
-    )
-    t["corr"] = correspondence_loss(output.o_kpt, o_gt)
-    t["geo"] = geometric_consistency_loss(output.p_kpt, output.o_kpt, batch["scale"])
+    t = {}
+    with jax.named_scope("loss"):
+        with jax.named_scope("com"):
+            for name, pred in (
+                ("miss", output.c_miss),
+                ("kpt", output.p_kpt),
+                ("dense", output.p_com),
+            ):
+                t[f"com_{name}"] = completion_loss(pred, target, squared=squared_chamfer)
+            t["com"] = (
+                w.com_miss * t["com_miss"] + w.com_kpt * t["com_kpt"] + w.com_dense * t["com_dense"]
+            )
+        with jax.named_scope("score"):
+            t["score"] = score_loss(
+                output.scores, output.candidates, target, temperature=score_temperature
+            )
+        with jax.named_scope("corr"):
+            o_gt = nocs_targets(
+                output.p_kpt,
+                batch["rotation"],
+                batch["translation"],
+                batch["scale"],
+                batch["category"],
+                symmetric_categories=symmetric_categories,
+            )
+            t["corr"] = correspondence_loss(output.o_kpt, o_gt)
+        with jax.named_scope("geo"):
+            t["geo"] = geometric_consistency_loss(output.p_kpt, output.o_kpt, batch["scale"])
     total = w.com * t["com"] + w.score * t["score"] + w.corr * t["corr"] + w.geo * t["geo"]
     return total, {k: jnp.asarray(v) for k, v in t.items()}

@@ -97,29 +97,32 @@ class KeypointCompletion(nnx.Module):
             selected = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (b, m))
             queries = jnp.broadcast_to(self.queries[...], (b, m, cfg.feature_dim))
         else:
-            c_miss = self.coarse(f_global).reshape(b, cfg.num_missing, 3)
-            c_vis = empty3
-            if cfg.num_visible:
-                _, c_vis = sample_farthest_points(points, cfg.num_visible)
-            candidates = jnp.concatenate([c_miss, c_vis], axis=1)
-            if self.use_selection:
-                scores = self.score_candidates(candidates, f_global)
-                _, selected = jax.lax.top_k(jax.lax.stop_gradient(scores), m)
-                c_kpt = gather_points(candidates, selected)
-            else:
-                selected = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (b, m))
-                c_kpt = candidates
-            queries = f_global[:, None, :] + self.query_pe(c_kpt)
+            with jax.named_scope("coarse"):
+                c_miss = self.coarse(f_global).reshape(b, cfg.num_missing, 3)
+                c_vis = empty3
+                if cfg.num_visible:
+                    _, c_vis = sample_farthest_points(points, cfg.num_visible)
+                candidates = jnp.concatenate([c_miss, c_vis], axis=1)
+                if self.use_selection:
+                    scores = self.score_candidates(candidates, f_global)
+                    _, selected = jax.lax.top_k(jax.lax.stop_gradient(scores), m)
+                    c_kpt = gather_points(candidates, selected)
+                else:
+                    selected = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (b, m))
+                    c_kpt = candidates
+                queries = f_global[:, None, :] + self.query_pe(c_kpt)
         f_kpt = queries
-        for layer in self.decoder:
-            f_kpt = layer(f_kpt, features)
-        p_kpt = c_kpt + self.kpt_head(f_kpt)
-        if cfg.dense_completion:
-            offsets = self.dense_head(jnp.concatenate([f_kpt, cfg.xyz_scale * p_kpt], axis=-1))
-            offsets = offsets.reshape(b, m, cfg.points_per_keypoint, 3)
-            p_com = (p_kpt[:, :, None, :] + offsets).reshape(b, m * cfg.points_per_keypoint, 3)
-        else:
-            p_com = p_kpt
+        with jax.named_scope("decoder"):
+            for layer in self.decoder:
+                f_kpt = layer(f_kpt, features)
+        with jax.named_scope("heads"):
+            p_kpt = c_kpt + self.kpt_head(f_kpt)
+            if cfg.dense_completion:
+                offsets = self.dense_head(jnp.concatenate([f_kpt, cfg.xyz_scale * p_kpt], axis=-1))
+                offsets = offsets.reshape(b, m, cfg.points_per_keypoint, 3)
+                p_com = (p_kpt[:, :, None, :] + offsets).reshape(b, m * cfg.points_per_keypoint, 3)
+            else:
+                p_com = p_kpt
         return Completion(
             c_miss,
             c_vis,

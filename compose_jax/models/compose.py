@@ -136,23 +136,31 @@ class ComPose(nnx.Module):
         pc = points - centroid[:, None, :]
         feats = self.backbone(pc)
         if cfg.use_rgb:
-            if image_features is None:
-                fmap = self.image_encoder(rgb)
-                image_features = gather_pixel_features(fmap, choose, image_size=cfg.image_size)
-            feats = jnp.concatenate([feats, image_features], axis=-1)
-        if self.project is not None:
-            feats = self.project(feats)
-        feats = feats + self.point_pe(pc)
-        for block in self.encoder:
-            feats = block(feats)
-        f_global = jnp.max(feats, axis=1)
-        comp = self.completion(pc, feats, f_global)
+            with jax.named_scope("image_branch"):
+                if image_features is None:
+                    fmap = self.image_encoder(rgb)
+                    image_features = gather_pixel_features(fmap, choose, image_size=cfg.image_size)
+                feats = jnp.concatenate([feats, image_features], axis=-1)
+        with jax.named_scope("encoder"):
+            if self.project is not None:
+                feats = self.project(feats)
+            with jax.named_scope("pe"):
+                feats = feats + self.point_pe(pc)
+            for block in self.encoder:
+                feats = block(feats)
+            f_global = jnp.max(feats, axis=1)
+        with jax.named_scope("completion"):
+            comp = self.completion(pc, feats, f_global)
         f_geo = comp.f_kpt
         if self.relation is not None:
-            f_geo = self.relation(comp.p_kpt, comp.f_kpt, pc, feats)
-        o_kpt = self.nocs(f_geo, category)
-        sim = umeyama(o_kpt, comp.p_kpt, with_scale=True)
-        size = _size(cfg.size_from, sim, comp.p_com, o_kpt)
+            with jax.named_scope("relation"):
+                f_geo = self.relation(comp.p_kpt, comp.f_kpt, pc, feats)
+        with jax.named_scope("nocs_head"):
+            o_kpt = self.nocs(f_geo, category)
+        with jax.named_scope("umeyama"):
+            sim = umeyama(o_kpt, comp.p_kpt, with_scale=True)
+        with jax.named_scope("size"):
+            size = _size(cfg.size_from, sim, comp.p_com, o_kpt)
         c = centroid[:, None, :]
         return ComPoseOutput(
             c_miss=comp.c_miss + c,

@@ -157,9 +157,11 @@ class SelfAttentionBlock(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (..., T, D) -> (..., T, D)."""
-        h = self.norm(x)
-        x = x + self.attn(h, h)
-        return x + self.ffn(x)
+        with jax.named_scope("attention"):
+            h = self.norm(x)
+            x = x + self.attn(h, h)
+        with jax.named_scope("ffn"):
+            return x + self.ffn(x)
 
 
 class CrossAttentionBlock(nnx.Module):
@@ -200,8 +202,10 @@ class CrossAttentionBlock(nnx.Module):
         self, x: jax.Array, memory: jax.Array, *, memory_mask: jax.Array | None = None
     ) -> jax.Array:
         """x: (..., T, D) queries; memory: (..., S, Dm); memory_mask (..., S) bool."""
-        x = x + self.cross(self.norm_ca(x), memory, key_mask=memory_mask)
-        if self.with_self_attention:
-            h = self.norm_sa(x)
-            x = x + self.self_attn(h, h)
-        return x + self.ffn(x)
+        with jax.named_scope("attention"):
+            x = x + self.cross(self.norm_ca(x), memory, key_mask=memory_mask)
+            if self.with_self_attention:
+                h = self.norm_sa(x)
+                x = x + self.self_attn(h, h)
+        with jax.named_scope("ffn"):
+            return x + self.ffn(x)

@@ -81,20 +81,25 @@ class SetAbstractionMSG(nnx.Module):
         Returns:
           centres (B, M, 3) float32 and their features (B, M, out_channels) float32.
         """
-        _, centers = sample_farthest_points(
-            xyz, self.num_centers, skip_small_norm=self.skip_small_norm
-        )
+        with jax.named_scope("fps"):
+            _, centers = sample_farthest_points(
+                xyz, self.num_centers, skip_small_norm=self.skip_small_norm
+            )
         outs = []
         for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
-            nb = ball_query(xyz, centers, radius=radius, max_neighbors=nsample)
-            grouped = gather_points(xyz, nb.idx) - centers[:, :, None, :]  # not / radius (§2)
-            if features is not None:
-                grouped = jnp.concatenate([grouped, gather_points(features, nb.idx)], axis=-1)
-            h = mlp(grouped)  # (B, M, K, C)
-            valid = nb.mask[..., None]
-            pooled = jnp.max(jnp.where(valid, h, -jnp.inf), axis=2)
-            # A centre is a cloud point, so it always has a hit; guard anyway against -inf.
-            outs.append(jnp.where(jnp.any(valid, axis=2), pooled, 0.0))
+            with jax.named_scope("ball_query"):
+                nb = ball_query(xyz, centers, radius=radius, max_neighbors=nsample)
+            with jax.named_scope("group"):
+                grouped = gather_points(xyz, nb.idx) - centers[:, :, None, :]  # not / radius (§2)
+                if features is not None:
+                    grouped = jnp.concatenate([grouped, gather_points(features, nb.idx)], axis=-1)
+            with jax.named_scope("mlp"):
+                h = mlp(grouped)  # (B, M, K, C)
+            with jax.named_scope("pool"):
+                valid = nb.mask[..., None]
+                pooled = jnp.max(jnp.where(valid, h, -jnp.inf), axis=2)
+                # A centre is a cloud point, so it always has a hit; guard anyway against -inf.
+                outs.append(jnp.where(jnp.any(valid, axis=2), pooled, 0.0))
         return centers, jnp.concatenate(outs, axis=-1)
 
 
@@ -176,12 +181,15 @@ class PointNet2MSG(nnx.Module):
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
             raise ValueError(f"xyz must be (B, N, 3), got {xyz.shape}")
         level_xyz, level_feat = [xyz], [None]
-        for level in self.sa:
-            c, f = level(level_xyz[-1], level_feat[-1])
-            level_xyz.append(c)
-            level_feat.append(f)
-        h = level_feat[-1]
-        for i, fp in enumerate(self.fp):
-            fine = len(self.sa) - 1 - i
-            h = fp(level_xyz[fine], level_xyz[fine + 1], level_feat[fine], h)
+        with jax.named_scope("pointnet2"):
+            for i, level in enumerate(self.sa):
+                with jax.named_scope(f"sa{i + 1}"):
+                    c, f = level(level_xyz[-1], level_feat[-1])
+                level_xyz.append(c)
+                level_feat.append(f)
+            h = level_feat[-1]
+            for i, fp in enumerate(self.fp):  # fp1 is the deepest level
+                fine = len(self.sa) - 1 - i
+                with jax.named_scope(f"fp{i + 1}"):
+                    h = fp(level_xyz[fine], level_xyz[fine + 1], level_feat[fine], h)
         return h

@@ -52,13 +52,15 @@ class GeometricRelationLayer(nnx.Module):
         """keypoints (B, M, 3) centred, keypoint_features (B, M, D), points (B, N, 3) centred,
         point_features (B, N, D) -> (B, M, D) geometry-aware keypoint features."""
         kpt = jax.lax.stop_gradient(keypoints)
-        nb = knn_points(kpt, points, k=self.num_neighbors)
-        rel = kpt[:, :, None, :] - gather_points(points, nb.idx)  # (B, M, K, 3)
-        memory = self.value(gather_points(point_features, nb.idx) + self.local_embed(rel))
-        f_hat = self.local_attn(keypoint_features[:, :, None, :], memory)[:, :, 0, :]
-        e_global = self.global_embed(kpt[:, :, None, :] - kpt[:, None, :, :]).mean(axis=2)
-        fused = f_hat + f_hat.mean(axis=1, keepdims=True) + self.abs_pe(kpt) + e_global
-        return f_hat + self.fuse(fused)
+        with jax.named_scope("local"):
+            nb = knn_points(kpt, points, k=self.num_neighbors)
+            rel = kpt[:, :, None, :] - gather_points(points, nb.idx)  # (B, M, K, 3)
+            memory = self.value(gather_points(point_features, nb.idx) + self.local_embed(rel))
+            f_hat = self.local_attn(keypoint_features[:, :, None, :], memory)[:, :, 0, :]
+        with jax.named_scope("global"):
+            e_global = self.global_embed(kpt[:, :, None, :] - kpt[:, None, :, :]).mean(axis=2)
+            fused = f_hat + f_hat.mean(axis=1, keepdims=True) + self.abs_pe(kpt) + e_global
+            return f_hat + self.fuse(fused)
 
 
 class GeometricRelationEncoder(nnx.Module):
