@@ -7,6 +7,8 @@ import os
 
 import jax
 
+import compose_jax  # noqa: F401  (adds the XLA CPU defaults before any backend starts)
+
 N_FAKE_DEVICES = 4
 jax.config.update("jax_num_cpu_devices", N_FAKE_DEVICES)
 jax.config.update("jax_platforms", "cpu")

@@ -52,11 +52,15 @@ class MLP(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (..., in_features) float -> (..., widths[-1])."""
+        # Rows flattened to 2-D: with 4-D activations XLA CPU picked transposed layouts for the
+        # weight gradients in the backward pass (a strided copy per layer, several times slower).
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1 or self.final_activation:
                 x = jax.nn.relu(x)
-        return x
+        return x.reshape(*lead, x.shape[-1])
 
 
 class PositionEmbedding(nnx.Module):

@@ -37,9 +37,11 @@ class SharedMLP(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (..., in_features) float -> (..., widths[-1]); BN statistics over all leading axes."""
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
         for linear, norm in zip(self.linears, self.norms):
             x = jax.nn.relu(norm(linear(x)))
-        return x
+        return x.reshape(*lead, x.shape[-1])
 
 
 class SetAbstractionMSG(nnx.Module):

@@ -10,7 +10,11 @@ import pytest
 from flax import nnx
 
 from compose_jax import models
-from compose_jax.models.attention import multi_head_attention, scaled_dot_product_attention
+from compose_jax.models.attention import (
+    blockwise_attention,
+    multi_head_attention,
+    scaled_dot_product_attention,
+)
 
 
 def _np_attention(q, k, v, mask=None):
@@ -26,7 +30,7 @@ def _np_attention(q, k, v, mask=None):
     return out
 
 
-@pytest.mark.parametrize("impl", ["einsum", "jax", "auto"])
+@pytest.mark.parametrize("impl", ["einsum", "jax", "auto", "blockwise"])
 @pytest.mark.parametrize("masked", [False, True])
 def test_scaled_dot_product_attention_matches_numpy(impl, masked):
     kq, kk, kv, km = jax.random.split(jax.random.key(0), 4)
@@ -36,6 +40,58 @@ def test_scaled_dot_product_attention_matches_numpy(impl, masked):
     mask = jax.random.bernoulli(km, 0.6, (2, 7)).at[:, 0].set(True) if masked else None
     out = scaled_dot_product_attention(q, k, v, key_mask=mask, implementation=impl)
     np.testing.assert_allclose(out, _np_attention(q, k, v, mask), atol=1e-5)
+
+
+# (T, S, key_block, query_block, entries): one block; several key blocks with an online
+# softmax and padding of S; several query blocks with padding of T; 1 head per loop iteration.
+BLOCK_CASES = [(6, 9, 1024, None, 2**20), (5, 11, 4, 2, 8), (7, 8, 3, 3, 9)]
+
+
+@pytest.mark.parametrize("t,s,kb,qb,entries", BLOCK_CASES)
+@pytest.mark.parametrize("masked", [False, True])
+def test_blockwise_attention_equals_einsum_in_value_and_float64_gradient(
+    t, s, kb, qb, entries, masked
+):
+    with jax.enable_x64(True):
+        ks = jax.random.split(jax.random.key(3), 5)
+        q = jax.random.normal(ks[0], (2, t, 2, 4), jnp.float64)
+        k = jax.random.normal(ks[1], (2, s, 2, 4), jnp.float64)
+        v = jax.random.normal(ks[2], (2, s, 2, 4), jnp.float64)
+        mask = jax.random.bernoulli(ks[3], 0.6, (2, s)).at[:, 0].set(True) if masked else None
+        ct = jax.random.normal(ks[4], (2, t, 2, 4), jnp.float64)
+
+        def block(q, k, v):
+            return blockwise_attention(
+                q,
+                k,
+                v,
+                key_mask=mask,
+                key_block=kb,
+                query_block=qb,
+                forward_entries=entries,
+                backward_entries=entries,
+            )
+
+        def plain(q, k, v):
+            return scaled_dot_product_attention(q, k, v, key_mask=mask, implementation="einsum")
+
+        np.testing.assert_allclose(block(q, k, v), plain(q, k, v), atol=1e-12)
+        np.testing.assert_allclose(block(q, k, v), _np_attention(q, k, v, mask), atol=1e-12)
+        g_block = jax.grad(lambda *a: jnp.sum(block(*a) * ct), argnums=(0, 1, 2))(q, k, v)
+        g_plain = jax.grad(lambda *a: jnp.sum(plain(*a) * ct), argnums=(0, 1, 2))(q, k, v)
+        for a, b in zip(g_block, g_plain):
+            np.testing.assert_allclose(a, b, atol=1e-12)
+        jax.test_util.check_grads(block, (q, k, v), order=1, modes=("rev",), eps=1e-6)
+
+
+def test_blockwise_attention_is_jittable_and_rejects_bad_blocks():
+    x = jax.random.normal(jax.random.key(0), (2, 33, 2, 8))
+    out = jax.jit(lambda a: blockwise_attention(a, a, a, key_block=8, query_block=16))(x)
+    np.testing.assert_allclose(out, _np_attention(x, x, x), atol=1e-5)
+    with pytest.raises(ValueError, match="key_block"):
+        blockwise_attention(x, x, x, key_block=0)
+    with pytest.raises(ValueError, match="q, k, v"):
+        blockwise_attention(x[0], x, x)
 
 
 def test_attention_rejects_bad_shapes():

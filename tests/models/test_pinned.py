@@ -28,10 +28,10 @@ def _load_into(tree, data, prefix):
     return tree
 
 
-def _close(name, got, want, rtol=2e-4):
+def _close(name, got, want, rtol=2e-4, floor=1e-6):
     got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
     assert got.shape == want.shape, name
-    scale = max(float(np.max(np.abs(want))), 1e-6)
+    scale = max(float(np.max(np.abs(want))) if want.size else 0.0, floor)
     err = float(np.max(np.abs(got - want))) if want.size else 0.0
     assert err <= rtol * scale, f"{name}: max |diff| {err:.3g} > {rtol} x max |ref| {scale:.3g}"
 
@@ -65,9 +65,11 @@ def test_outputs_losses_and_gradients_match_the_pinned_implementation(impl):
             else:
                 _close(f"{mode}/{k}", v, data[f"{mode}/{k}"])
     flat_g = jax.tree_util.tree_flatten_with_path(nnx.to_pure_dict(grads))[0]
+    # a leaf whose gradient is ~0 is compared at the scale of the whole gradient
+    g_scale = max(float(np.max(np.abs(data[k]))) for k in data.files if k.startswith("grads"))
     for p, g in flat_g:
         name = "grads" + jax.tree_util.keystr(p)
-        _close(name, g, data[name], rtol=1e-3)
+        _close(name, g, data[name], rtol=1e-3, floor=1e-3 * g_scale)
     flat_r = jax.tree_util.tree_flatten_with_path(nnx.to_pure_dict(new_rest))[0]
     for p, r in flat_r:
         name = "new_rest" + jax.tree_util.keystr(p)

@@ -118,6 +118,38 @@ def test_ball_query_duplicates_in_index_order():
     np.testing.assert_array_equal(nb.mask[0, 0], [True] * 3 + [False] * 3)
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_ball_query_hits_spanning_several_bit_words(masked):
+    # N = 100 is 4 words of 32 bits (the last one partial); a large radius gives up to 100 hits,
+    # so the first K = 45 hits cross word boundaries, and K > 32 needs more than one word.
+    pts = _cloud(8, n=100)
+    centers = _cloud(9, n=5) * 0.3
+    mask = _mask(10, n=100) if masked else None
+    nb = ball(pts, centers, radius=1.8, max_neighbors=45, mask=mask)
+    for b in range(B):
+        idx, valid = ref.ball_query(pts[b], centers[b], 1.8, 45, None if mask is None else mask[b])
+        np.testing.assert_array_equal(nb.idx[b], idx)
+        np.testing.assert_array_equal(nb.mask[b], valid)
+    assert np.asarray(nb.mask).sum(-1).max() > 32
+
+
+def test_ball_query_membership_is_exact_at_the_sphere():
+    # Regression: the earlier |a|^2 + |b|^2 - 2ab expansion counted points just outside the
+    # radius as hits (2 of 12,288 centres of an SA1-sized level; this seed has one such centre).
+    # Membership is now the exact float32 (dx^2 + dy^2) + dz^2 < r^2 of a direct reference.
+    rng = np.random.default_rng(10)
+    pts = (rng.normal(size=(1, 4096, 3)) * [0.02, 0.03, 0.02]).astype(np.float32)
+    centers = (pts[:, ::8] + rng.normal(size=(1, 512, 3)) * 0.003).astype(np.float32)
+    nb = ball(pts, centers, radius=0.01, max_neighbors=16)
+    d = pts[0, None, :, :] - centers[0, :, None, :]
+    d2 = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
+    hits = d2 < np.float32(0.01) ** 2
+    first16 = [np.flatnonzero(h)[:16] for h in hits]
+    for c, want in enumerate(first16):
+        np.testing.assert_array_equal(np.asarray(nb.idx[0, c, : len(want)]), want)
+        assert int(np.asarray(nb.mask[0, c]).sum()) == len(want)
+
+
 def test_ball_query_n_equals_m_on_integer_grid():
     g = np.random.default_rng(23).integers(-2, 3, size=(B, N, 3)).astype(np.float32)
     nb = ball(g, g, radius=1.5, max_neighbors=6)  # centres == points: every centre hits itself
