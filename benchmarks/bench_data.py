@@ -17,6 +17,8 @@ import statistics
 import sys
 import time
 
+import compose_jax  # noqa: F401  (XLA CPU defaults, before any JAX computation)
+
 
 def _versions():
     import numpy

@@ -27,6 +27,8 @@ import statistics
 import sys
 import time
 
+import compose_jax  # noqa: F401  (XLA CPU defaults, before any JAX computation)
+
 SETTINGS = {
     "depth128": dict(use_rgb=False, feature_dim=128),
     "depth256": dict(use_rgb=False, feature_dim=256),

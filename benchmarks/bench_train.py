@@ -22,6 +22,8 @@ import subprocess
 import sys
 import time
 
+import compose_jax  # noqa: F401  (XLA CPU defaults, before any JAX computation)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIZES = {
     "default": ("default.py", None),

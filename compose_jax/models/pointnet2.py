@@ -17,6 +17,11 @@ from flax import nnx
 from compose_jax.ops import ball_query, gather_points, sample_farthest_points, three_nn_interpolate
 
 
+def _rows(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x (..., C) @ w (C, D) on 2-D rows (XLA CPU picks good layouts for 2-D dots)."""
+    return (x.reshape(-1, x.shape[-1]) @ w).reshape(*x.shape[:-1], w.shape[-1])
+
+
 class SharedMLP(nnx.Module):
     """Per-point Linear(no bias) -> BatchNorm -> ReLU stack (PyTorch ``SharedMLP`` with bn=True)."""
 
@@ -42,6 +47,38 @@ class SharedMLP(nnx.Module):
         for linear, norm in zip(self.linears, self.norms):
             x = jax.nn.relu(norm(linear(x)))
         return x.reshape(*lead, x.shape[-1])
+
+    def after_first_product(self, z: jax.Array) -> jax.Array:
+        """The MLP given its first layer's product z = x W1 (..., widths[0]): BN -> ReLU, then the
+        remaining layers. ``mlp(x) == mlp.after_first_product(x @ W1)``."""
+        lead = z.shape[:-1]
+        x = jax.nn.relu(self.norms[0](z.reshape(-1, z.shape[-1])))
+        for linear, norm in zip(self.linears[1:], self.norms[1:]):
+            x = jax.nn.relu(norm(linear(x)))
+        return x.reshape(*lead, x.shape[-1])
+
+
+@jax.custom_vjp
+def _max_over_neighbors(h: jax.Array) -> jax.Array:
+    """(B, M, K, C) -> (B, M, C) max over K. The gradient goes to the first maximal slot (as
+    PyTorch's max pooling does), so the backward pass keeps a (B, M, C) argmax instead of a
+    (B, M, K, C) tie mask. Padded ball-query slots repeat the first hit, so their ties carry the
+    same total gradient either way."""
+    return jnp.max(h, axis=2)
+
+
+def _max_fwd(h):
+    arg = jnp.argmax(h, axis=2)
+    return jnp.take_along_axis(h, arg[:, :, None, :], axis=2)[:, :, 0], (arg, h.shape[2])
+
+
+def _max_bwd(res, g):
+    arg, k = res
+    slots = jax.lax.broadcasted_iota(arg.dtype, (*arg.shape[:2], k, arg.shape[2]), 2)
+    return (jnp.where(slots == arg[:, :, None, :], g[:, :, None, :], 0.0).astype(g.dtype),)
+
+
+_max_over_neighbors.defvjp(_max_fwd, _max_bwd)
 
 
 class SetAbstractionMSG(nnx.Module):
@@ -92,16 +129,23 @@ class SetAbstractionMSG(nnx.Module):
             with jax.named_scope("ball_query"):
                 nb = ball_query(xyz, centers, radius=radius, max_neighbors=nsample)
             with jax.named_scope("group"):
-                grouped = gather_points(xyz, nb.idx) - centers[:, :, None, :]  # not / radius (§2)
+                # The MLP's first layer on [relative xyz, neighbour features] is computed as
+                # rel @ W_xyz + (features @ W_feat)[neighbours]: the product with the features is
+                # taken per point (N rows) and gathered, instead of gathering the C-wide features
+                # and multiplying on M * K rows (docs/performance.md). Relative xyz is not divided
+                # by the radius (docs/design.md).
+                w1 = mlp.linears[0].kernel[...]
+                rel = gather_points(xyz, nb.idx) - centers[:, :, None, :]
+                z = _rows(rel, w1[:3])
                 if features is not None:
-                    grouped = jnp.concatenate([grouped, gather_points(features, nb.idx)], axis=-1)
+                    z = z + gather_points(_rows(features, w1[3:]), nb.idx)
             with jax.named_scope("mlp"):
-                h = mlp(grouped)  # (B, M, K, C)
+                h = mlp.after_first_product(z)  # (B, M, K, C)
             with jax.named_scope("pool"):
-                valid = nb.mask[..., None]
-                pooled = jnp.max(jnp.where(valid, h, -jnp.inf), axis=2)
-                # A centre is a cloud point, so it always has a hit; guard anyway against -inf.
-                outs.append(jnp.where(jnp.any(valid, axis=2), pooled, 0.0))
+                # Unfilled slots repeat the first hit, so the max over all K slots is the max
+                # over the hits; a centre with no hit (only possible with masked points) gets 0.
+                pooled = _max_over_neighbors(h)
+                outs.append(jnp.where(jnp.any(nb.mask, axis=2)[..., None], pooled, 0.0))
         return centers, jnp.concatenate(outs, axis=-1)
 
 
