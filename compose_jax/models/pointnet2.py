@@ -14,7 +14,13 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from compose_jax.ops import ball_query, gather_points, sample_farthest_points, three_nn_interpolate
+from compose_jax.ops import (
+    ball_query,
+    gather_points,
+    interpolate_with,
+    sample_farthest_points,
+    three_nn_weights,
+)
 
 
 def _rows(x: jax.Array, w: jax.Array) -> jax.Array:
@@ -166,10 +172,16 @@ class FeaturePropagation(nnx.Module):
     ) -> jax.Array:
         """fine_xyz (B, N, 3), coarse_xyz (B, M, 3), fine_features (B, N, C1) or None,
         coarse_features (B, M, C2) -> (B, N, widths[-1])."""
-        h = three_nn_interpolate(fine_xyz, coarse_xyz, coarse_features)
+        # MLP(concat[interp(F), skip]) with the first (bias-free) layer split and moved in front
+        # of the interpolation, which is linear: interp(F) W_a = interp(F W_a). The product is
+        # taken on the M coarse rows, and the interpolated tensor has the first layer's width.
+        idx, w = three_nn_weights(fine_xyz, coarse_xyz)
+        w1 = self.mlp.linears[0].kernel[...]
+        c = coarse_features.shape[-1]
+        z = interpolate_with(_rows(coarse_features, w1[:c]), idx, w)
         if fine_features is not None:
-            h = jnp.concatenate([h, fine_features], axis=-1)
-        return self.mlp(h)
+            z = z + _rows(fine_features, w1[c:])
+        return self.mlp.after_first_product(z)
 
 
 class PointNet2MSG(nnx.Module):

@@ -35,8 +35,10 @@ from compose_jax.ops.grouping import (
     ball_query,
     gather_points,
     group_relative,
+    interpolate_with,
     knn_points,
     three_nn_interpolate,
+    three_nn_weights,
 )
 from compose_jax.ops.rotation import (
     geodesic_angle,
@@ -66,7 +68,9 @@ __all__ = [
     "remove_symmetric_yaw",
     "rotation_6d_to_matrix",
     "sample_farthest_points",
+    "interpolate_with",
     "three_nn_interpolate",
+    "three_nn_weights",
     "umeyama",
     "y_axis_angle",
 ]

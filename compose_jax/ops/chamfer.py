@@ -24,24 +24,28 @@ def _auto_block(b: int, n: int, m: int) -> int:
 def _nearest(a, b, b_mask, block: int):
     """(B, P, 3), (B, Q, 3), (B, Q) bool -> (B, P) int32 index of the nearest valid b per a.
 
-    A ``lax.scan`` over blocks of ``block`` rows of ``a``; each block builds one (B, block, Q)
-    matrix by the |a|^2 + |b|^2 - 2ab expansion (a matmul) and takes its argmin over the last,
-    contiguous axis (ties: lowest index). Peak memory is O(B * block * Q). Running it once per
-    direction measured faster on CPU than one scan taking the argmin over both axes.
+    A ``lax.scan`` over blocks of ``block`` rows of ``a``; each block is one argmin over
+    (B, block, Q) squared distances written coordinate-wise, (dx^2 + dy^2) + dz^2, which XLA
+    fuses into the reduction, so the distances are never stored (ties: lowest index). Peak memory
+    is O(B * block) beyond the inputs even when the fusion does not happen, O(B * block * Q).
     """
     bsz, p, _ = a.shape
     n_blocks = -(-p // block)
     ap = jnp.pad(a, ((0, 0), (0, n_blocks * block - p), (0, 0)))
     blocks = jnp.moveaxis(ap.reshape(bsz, n_blocks, block, 3), 1, 0)
-    # b's squared norm, +inf for padding so that it is never the nearest.
-    b_sq = jnp.where(b_mask, jnp.sum(b * b, axis=-1), jnp.asarray(jnp.inf, a.dtype))
+    inf = jnp.asarray(jnp.inf, a.dtype)
+    bc = [b[:, None, :, c] for c in range(3)]
 
     def one_block(_, ab):
-        cross = jnp.einsum("bic,bjc->bij", ab, b, precision=lax.Precision.HIGHEST)
-        d = jnp.sum(ab * ab, axis=-1)[:, :, None] + b_sq[:, None, :] - 2.0 * cross
+        diff = [ab[:, :, None, c] - bc[c] for c in range(3)]
+        d = (diff[0] * diff[0] + diff[1] * diff[1]) + diff[2] * diff[2]
+        d = jnp.where(b_mask[:, None, :], d, inf)
         return None, jnp.argmin(d, axis=2).astype(jnp.int32)
 
-    _, nn = lax.scan(one_block, None, blocks)
+    if n_blocks == 1:
+        nn = one_block(None, blocks[0])[1][None]
+    else:
+        _, nn = lax.scan(one_block, None, blocks)
     return jnp.moveaxis(nn, 0, 1).reshape(bsz, n_blocks * block)[:, :p]
 
 
@@ -74,7 +78,7 @@ def chamfer_distance(
     (``squared=False``, what the peers train with; architecture.md §14.1).
 
     The nearest neighbours are found blockwise (``block_size`` x points against all of y at a
-    time) and not differentiated; the distances are then recomputed exactly from the matched
+    time, exact coordinate differences fused into an argmin) and not differentiated; the distances are then recomputed exactly from the matched
     pairs, so the value and the gradient (the envelope theorem: d min = d of the argmin pair) cost
     O(N + M) memory beyond one block. B=1 with 65,536 points per side runs in well under 2 GB.
 
@@ -102,14 +106,9 @@ def chamfer_distance(
         _auto_block(b, n, m) if block_size is None else check_positive_int("block_size", block_size)
     )
     block = min(block, n)
-    # Search in a frame centred on x: the |a|^2 + |b|^2 - 2ab expansion loses precision with the
-    # clouds' distance from the origin (camera-frame objects sit ~1 m away).
+    # The search compares exact coordinate differences (no |a|^2 + |b|^2 - 2ab expansion), so
+    # it needs no re-centring; it is not differentiated (the distances are recomputed below).
     xs, ys = lax.stop_gradient(x), lax.stop_gradient(y)
-    w = x_mask.astype(dtype)[..., None]
-    centre = jnp.sum(xs * w, axis=1, keepdims=True) / jnp.maximum(
-        jnp.sum(w, axis=1, keepdims=True), 1
-    )
-    xs, ys = xs - centre, ys - centre
     x_nn = _nearest(xs, ys, y_mask, block)
     # The y -> x pass uses blocks of y holding as many pairs as one x block.
     y_nn = _nearest(ys, xs, x_mask, m if block == n else max(1, min(m, block * m // n)))

@@ -141,6 +141,36 @@ def ball_query(
     return Neighbors(idx=idx, dists=dists, mask=valid)
 
 
+# knn_points takes k argmin passes instead of lax.top_k up to this k: at B=24 the 3-NN of 1024
+# points among 512 measured 1.2-2x faster and the 1-NN of 1024 among 1024 3-4x faster (top_k is
+# a sort-like custom call on CPU), while top_k stays faster for the 16/32-NN of 64 among 1024.
+_PASSES_MAX_K = 4
+
+
+def _knn_by_min_passes(queries, points, k, mask):
+    """(B, M, 3), (B, N, 3), static k, (B, N) bool -> (B, M, k) int32 indices in ascending
+    (squared distance, index) order: k argmin passes over a distance computation that XLA fuses
+    into each reduction (the (B, M, N) matrix is never stored), each pass excluding the earlier
+    picks. ``argmin`` returns the first minimal index, so ties go to the lower index as with
+    ``lax.top_k``. Slots past the number of valid points hold arbitrary indices (the caller
+    replaces them)."""
+    n = points.shape[1]
+    iota = lax.broadcasted_iota(jnp.int32, (1, 1, n), 2)
+    inf = jnp.asarray(jnp.inf, jnp.result_type(queries, points))
+    picks = []
+    q = [queries[:, :, None, c] for c in range(3)]
+    p = [points[:, None, :, c] for c in range(3)]
+    for _ in range(k):
+        # coordinate-wise (structure of arrays) so that XLA fuses it into the argmin
+        diff = [qc - pc for qc, pc in zip(q, p)]
+        d2 = (diff[0] * diff[0] + diff[1] * diff[1]) + diff[2] * diff[2]
+        d2 = jnp.where(mask[:, None, :], d2, inf)
+        for prev in picks:
+            d2 = jnp.where(iota == prev, inf, d2)
+        picks.append(jnp.argmin(d2, axis=-1, keepdims=True).astype(jnp.int32))
+    return jnp.concatenate(picks, axis=-1)
+
+
 def knn_points(
     queries: jax.Array, points: jax.Array, *, k: int, mask: jax.Array | None = None
 ) -> Neighbors:
@@ -161,18 +191,62 @@ def knn_points(
     _, n, _ = check_points("points", points, batch=b)
     k = check_positive_int("k", k, maximum=n)
     mask = check_mask("mask", mask, (b, n))
-    d2 = pairwise_sq_dists(queries, points)
-    neg = jnp.where(mask[:, None, :], -d2, -jnp.inf)
-    # lax.top_k beat a stable sort (20x) and k rounds of argmin (4x) at B=24, N=1024, M=64,
-    # K=16/32 on the project CPU, and returns the lower index first among ties. The barrier keeps
-    # XLA from fusing the post-processing below into it, which rewrote the TopK into a full sort
-    # and made the op ~15x slower on CPU.
-    _, idx = lax.optimization_barrier(lax.top_k(neg, k))
+    if k <= _PASSES_MAX_K:
+        idx = _knn_by_min_passes(queries, points, k, mask)
+    else:
+        d2 = pairwise_sq_dists(queries, points)
+        neg = jnp.where(mask[:, None, :], -d2, -jnp.inf)
+        # lax.top_k beat a stable sort (20x) and k rounds of argmin (4x) at B=24, N=1024, M=64,
+        # K=16/32 on the project CPU, and returns the lower index first among ties. The barrier
+        # keeps XLA from fusing the post-processing below into it, which rewrote the TopK into a
+        # full sort and made the op ~15x slower on CPU.
+        _, idx = lax.optimization_barrier(lax.top_k(neg, k))
     n_valid = jnp.sum(mask, axis=1)[:, None, None]
     valid = jnp.broadcast_to(jnp.arange(k)[None, None, :] < n_valid, (b, m, k))
     idx = jnp.where(valid, idx, jnp.where(valid[..., :1], idx[..., :1], 0)).astype(jnp.int32)
-    dists = jnp.take_along_axis(d2, idx, axis=-1)
+    diff = queries[:, :, None, :] - gather_points(points, idx)
+    dists = jnp.sum(diff * diff, axis=-1)  # the same difference form as pairwise_sq_dists
     return Neighbors(idx=idx, dists=dists, mask=valid)
+
+
+def three_nn_weights(
+    unknown: jax.Array, known: jax.Array, *, known_mask: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """Indices and inverse-distance weights of the (up to) 3 nearest known points.
+
+    ``three_nn_interpolate(u, k, f) == sum_j w[..., j, None] * f[b, idx[..., j]]``; apart, the
+    weights let a caller interpolate any linear function of the features (PointNet++ FP levels
+    interpolate the product with their first layer, which is narrower).
+
+    Args:
+      unknown: (B, N, 3) float, where to interpolate.
+      known: (B, M, 3) float, points carrying features.
+      known_mask: optional (B, M) bool, True for real known points.
+
+    Returns:
+      idx (B, N, J) int32 and w (B, N, J) float with J = min(3, M); the weights of each row sum
+      to 1 over its valid neighbours (all 0 when there is none).
+    """
+    b, _, _ = check_points("unknown", unknown)
+    _, m, _ = check_points("known", known, batch=b)
+    known_mask = check_mask("known_mask", known_mask, (b, m))
+    nb = knn_points(unknown, known, k=min(3, m), mask=known_mask)
+    dist = safe_sqrt(nb.dists)
+    w = jnp.where(nb.mask, 1.0 / (dist + 1e-8), 0.0)
+    w = w / jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(w.dtype).tiny)
+    return nb.idx, w
+
+
+def interpolate_with(values: jax.Array, idx: jax.Array, w: jax.Array) -> jax.Array:
+    """sum_j w[..., j] * values[b, idx[..., j]]: (B, M, C), (B, N, J) int, (B, N, J) -> (B, N, C).
+
+    Written as J weighted row gathers added up, which XLA fuses into one pass without building
+    the (B, N, J, C) gathered tensor.
+    """
+    out = w[..., 0, None] * gather_points(values, idx[..., 0])
+    for j in range(1, idx.shape[-1]):
+        out = out + w[..., j, None] * gather_points(values, idx[..., j])
+    return out
 
 
 def three_nn_interpolate(
@@ -185,7 +259,7 @@ def three_nn_interpolate(
     """Inverse-distance interpolation from the 3 nearest known points (PointNet++ FP layers).
 
     Weights are ``w_i = 1 / (d_i + 1e-8)`` normalised over the (up to) 3 nearest valid known
-    points, with ``d_i`` the Euclidean distance (architecture.md §2). Gradients flow to the
+    points, with ``d_i`` the Euclidean distance (docs/design.md). Gradients flow to the
     features and to both point sets; the distance uses a square root with a zero derivative at
     coincident points, so they stay finite there.
 
@@ -202,10 +276,5 @@ def three_nn_interpolate(
     b, _, _ = check_points("unknown", unknown)
     _, m, _ = check_points("known", known, batch=b)
     check_array("known_features", known_features, (b, m, None), floating=True)
-    known_mask = check_mask("known_mask", known_mask, (b, m))
-    nb = knn_points(unknown, known, k=min(3, m), mask=known_mask)
-    dist = safe_sqrt(nb.dists)
-    w = jnp.where(nb.mask, 1.0 / (dist + 1e-8), 0.0)
-    w = w / jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(w.dtype).tiny)
-    feats = gather_points(known_features, nb.idx)  # (B, N, 3, C)
-    return jnp.einsum("bnk,bnkc->bnc", w, feats, precision=lax.Precision.HIGHEST)
+    idx, w = three_nn_weights(unknown, known, known_mask=known_mask)
+    return interpolate_with(known_features, idx, w)

@@ -44,6 +44,8 @@ def sample_farthest_points(
       sampled: (B, M, 3) float, ``points`` at ``idx``.
     """
     b, n, _ = check_points("points", points)
+    if n == 0:
+        raise ValueError(f"points must hold at least one point per cloud, got shape {points.shape}")
     m = check_positive_int("num_samples", num_samples)
     if isinstance(start_index, bool) or not isinstance(start_index, int | np.integer):
         raise ValueError(f"start_index must be an int in [0, {n}), got {start_index!r}")
@@ -51,6 +53,9 @@ def sample_farthest_points(
     if not 0 <= start_index < n:
         raise ValueError(f"start_index must be an int in [0, {n}), got {start_index!r}")
     mask = check_mask("mask", mask, (b, n))
+    # A point with a NaN or infinite coordinate is never sampled, like a masked one: its
+    # distances would otherwise poison the running minimum of every other point.
+    mask = mask & jnp.all(jnp.isfinite(points), axis=-1)
     x, y, z = points[..., 0], points[..., 1], points[..., 2]  # structure of arrays (jax_stack §8)
     candidate = mask
     if skip_small_norm:
@@ -58,7 +63,7 @@ def sample_farthest_points(
     first = jnp.where(mask[:, start_index], start_index, jnp.argmax(mask, axis=1)).astype(jnp.int32)
     first = jnp.where(jnp.any(mask, axis=1), first, start_index).astype(jnp.int32)
     # min_dist: running squared distance to the chosen set; -1 marks chosen points and -2 points
-    # that can never be chosen, so argmax takes an unchosen valid point while one is left.
+    # that can never be chosen, so the max is an unchosen valid point while one is left.
     dtype = points.dtype
     min_dist = jnp.where(candidate, jnp.asarray(jnp.inf, dtype), jnp.asarray(-2.0, dtype))
     iota = lax.broadcasted_iota(jnp.int32, (b, n), 1)
@@ -70,11 +75,15 @@ def sample_farthest_points(
         fy = jnp.take_along_axis(y, far[:, None], axis=1)
         fz = jnp.take_along_axis(z, far[:, None], axis=1)
         d = (x - fx) ** 2 + (y - fy) ** 2 + (z - fz) ** 2
-        min_dist = jnp.minimum(min_dist, d)
+        # negative entries (chosen / never choosable) stay; a non-finite `far` (only when a cloud
+        # has no valid point) leaves the distances alone
+        min_dist = jnp.where(min_dist < 0, min_dist, jnp.minimum(min_dist, jnp.nan_to_num(d)))
         min_dist = jnp.where(iota == far[:, None], jnp.asarray(-1.0, dtype), min_dist)
-        nxt = jnp.argmax(min_dist, axis=1).astype(jnp.int32)
-        best = jnp.take_along_axis(min_dist, nxt[:, None], axis=1)[:, 0]
-        return idx, min_dist, jnp.where(best >= 0, nxt, first)
+        # argmax as a max and a min over the indices attaining it (two plain reductions are 2x
+        # faster on CPU than the variadic argmax reduction); ties: lowest index
+        best = jnp.max(min_dist, axis=1, keepdims=True)
+        nxt = jnp.min(jnp.where(min_dist == best, iota, n - 1), axis=1).astype(jnp.int32)
+        return idx, min_dist, jnp.where(best[:, 0] >= 0, nxt, first)
 
     idx0 = jnp.zeros((b, m), jnp.int32)
     idx, _, _ = lax.fori_loop(0, m, body, (idx0, min_dist, first))

@@ -62,6 +62,20 @@ def test_fps_fewer_valid_points_than_samples():
     assert sorted(idx_all[:5]) == list(range(5)) and list(idx_all[5:]) == [0, 0]
 
 
+def test_fps_skips_non_finite_points():
+    # Regression: one NaN point made every later sample index 0 (NaN distances won the argmax).
+    pts = _cloud(12)
+    pts[0, 5] = np.nan
+    pts[1, [0, 7]] = [np.inf, 0.0, 0.0]  # the start point itself is not finite
+    idx = np.asarray(fps(pts, M)[0])
+    assert 5 not in idx[0] and len(set(idx[0])) == M
+    assert 0 not in idx[1] and 7 not in idx[1] and idx[1, 0] == 1  # lowest finite point first
+    keep = np.ones((B, N), bool)
+    keep[0, 5] = keep[1, [0, 7]] = False
+    for b in range(2):
+        np.testing.assert_array_equal(idx[b], np.asarray(fps(pts, M, mask=keep)[0][b]))
+
+
 def test_fps_duplicates_and_small_norm_skip():
     pts = _cloud(3)
     pts[:, 1::2] = pts[:, 0::2]  # every point twice
@@ -259,6 +273,7 @@ def test_three_nn_interpolate_check_grads_float64():
         (lambda p: ops.sample_farthest_points(p[0], 4), "points must have shape"),
         (lambda p: ops.sample_farthest_points(p, 0), "num_samples"),
         (lambda p: ops.sample_farthest_points(p, 4, start_index=N), "start_index"),
+        (lambda p: ops.sample_farthest_points(p[:, :0], 4), r"at least one point.*\(3, 0, 3\)"),
         (
             lambda p: ops.sample_farthest_points(p, 4, mask=np.ones((B, N))),
             "mask must be a boolean",
