@@ -28,6 +28,62 @@ def _rows(x: jax.Array, w: jax.Array) -> jax.Array:
     return (x.reshape(-1, x.shape[-1]) @ w).reshape(*x.shape[:-1], w.shape[-1])
 
 
+@jax.custom_vjp
+def batch_norm_relu(z: jax.Array, scale: jax.Array, bias: jax.Array, eps: float):
+    """Training-mode BatchNorm followed by ReLU over the rows of z, as one op.
+
+    Args:
+      z: (R, C) float pre-activations; statistics are over the R rows.
+      scale, bias: (C,) float BatchNorm affine parameters.
+      eps: variance epsilon.
+
+    Returns:
+      (relu((z - mean) / sqrt(var + eps) * scale + bias), mean, var) with the batch mean and
+      the biased variance ``max(E[z^2] - E[z]^2, 0)`` (flax's fast variance, so the running
+      statistics match ``nnx.BatchNorm``); mean and var carry no gradient.
+
+    The custom VJP keeps only z and per-channel vectors and recomputes the normalised values and
+    the ReLU mask in the backward pass (the textbook BatchNorm gradient through the batch
+    statistics), instead of autodiff's several saved (R, C) intermediates.
+    """
+    return _bn_relu_fwd(z, scale, bias, eps)[0]
+
+
+def _bn_relu_fwd(z, scale, bias, eps):
+    mean = jnp.mean(z, axis=0)
+    var = jnp.maximum(jnp.mean(z * z, axis=0) - mean * mean, 0.0)
+    inv = jax.lax.rsqrt(var + eps)
+    y = jax.nn.relu((z - mean) * (inv * scale) + bias)
+    return (y, mean, var), (z, mean, inv, scale, bias)
+
+
+def _bn_relu_bwd(res, cts):
+    z, mean, inv, scale, bias = res
+    dy = cts[0]  # the statistics outputs are for the running averages only
+    zhat = (z - mean) * inv
+    dyh = jnp.where(zhat * scale + bias > 0, dy, 0.0)
+    dbias = jnp.sum(dyh, axis=0)
+    dscale = jnp.sum(dyh * zhat, axis=0)
+    n = z.shape[0]
+    dz = (scale * inv) * (dyh - dbias / n - zhat * (dscale / n))
+    return dz, dscale, dbias, None
+
+
+batch_norm_relu.defvjp(_bn_relu_fwd, _bn_relu_bwd)
+
+
+def _bn_relu(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
+    """relu(norm(z)) for 2-D z; in training mode through ``batch_norm_relu`` with nnx.BatchNorm's
+    running-average update."""
+    if norm.use_running_average:
+        return jax.nn.relu(norm(z))
+    y, mean, var = batch_norm_relu(z, norm.scale[...], norm.bias[...], norm.epsilon)
+    m = norm.momentum
+    norm.mean[...] = jax.lax.stop_gradient(m * norm.mean[...] + (1 - m) * mean)
+    norm.var[...] = jax.lax.stop_gradient(m * norm.var[...] + (1 - m) * var)
+    return y
+
+
 class SharedMLP(nnx.Module):
     """Per-point Linear(no bias) -> BatchNorm -> ReLU stack (PyTorch ``SharedMLP`` with bn=True)."""
 
@@ -51,16 +107,16 @@ class SharedMLP(nnx.Module):
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
         for linear, norm in zip(self.linears, self.norms):
-            x = jax.nn.relu(norm(linear(x)))
+            x = _bn_relu(norm, linear(x))
         return x.reshape(*lead, x.shape[-1])
 
     def after_first_product(self, z: jax.Array) -> jax.Array:
         """The MLP given its first layer's product z = x W1 (..., widths[0]): BN -> ReLU, then the
         remaining layers. ``mlp(x) == mlp.after_first_product(x @ W1)``."""
         lead = z.shape[:-1]
-        x = jax.nn.relu(self.norms[0](z.reshape(-1, z.shape[-1])))
+        x = _bn_relu(self.norms[0], z.reshape(-1, z.shape[-1]))
         for linear, norm in zip(self.linears[1:], self.norms[1:]):
-            x = jax.nn.relu(norm(linear(x)))
+            x = _bn_relu(norm, linear(x))
         return x.reshape(*lead, x.shape[-1])
 
 
@@ -74,8 +130,12 @@ def _max_over_neighbors(h: jax.Array) -> jax.Array:
 
 
 def _max_fwd(h):
-    arg = jnp.argmax(h, axis=2)
-    return jnp.take_along_axis(h, arg[:, :, None, :], axis=2)[:, :, 0], (arg, h.shape[2])
+    out = jnp.max(h, axis=2)
+    # first maximal slot as a min over the slots attaining the max: two plain reductions,
+    # several times faster on CPU than the variadic argmax reduction
+    slots = jax.lax.broadcasted_iota(jnp.int32, h.shape, 2)
+    arg = jnp.min(jnp.where(h == out[:, :, None, :], slots, h.shape[2] - 1), axis=2)
+    return out, (arg, h.shape[2])
 
 
 def _max_bwd(res, g):
