@@ -148,7 +148,7 @@ def _cases(rng):
                     lambda c_np=c_np, k=k: sp_knn(c_np, pts, k),
                 )
             )
-    feats_np = rng.normal(size=(B, 512, 64)).astype(np.float32)
+    feats_np = rng.normal(size=(B, 512, 256)).astype(np.float32)
     feats, known = jnp.asarray(feats_np), dev[:, :512]
     idx = jnp.asarray(rng.integers(0, N, size=(B, 512, 32)), jnp.int32)
     fvals = jnp.asarray(rng.normal(size=(B, N, 64)).astype(np.float32))
@@ -164,7 +164,7 @@ def _cases(rng):
     interp = jax.jit(ops.three_nn_interpolate)
     cases.append(
         (
-            "three_nn_interpolate 512->1024, C=64",
+            "three_nn_interpolate 512->1024, C=256",
             lambda: interp(dev, known, feats),
             "cKDTree",
             lambda: sp_three_nn(pts, pts[:, :512], feats_np),

@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from compose_jax.models import _matmul
+
 IMPLEMENTATIONS = ("auto", "einsum", "blockwise", "jax", "cudnn")
 
 # "auto" on CPU: blockwise from this many logits per head (T * S) on.
@@ -93,12 +95,12 @@ def scaled_dot_product_attention(
             q, k, v, mask=mask, implementation=None if impl == "jax" else "cudnn"
         )
     scale = 1.0 / math.sqrt(q.shape[-1])
-    logits = jnp.einsum("bthd,bshd->bhts", q, k) * scale
+    logits = _matmul.einsum("bthd,bshd->bhts", q, k) * scale
     if key_mask is not None:
         big_neg = jnp.finfo(logits.dtype).min
         logits = jnp.where(key_mask[:, None, None, :], logits, big_neg)
     weights = jax.nn.softmax(logits, axis=-1)
-    return jnp.einsum("bhts,bshd->bthd", weights, v)
+    return _matmul.einsum("bhts,bshd->bthd", weights, v).astype(v.dtype)
 
 
 def multi_head_attention(
@@ -137,14 +139,14 @@ def multi_head_attention(
     head_dim = channels // num_heads
 
     def project(x, w, b):
-        y = x @ w + b
+        y = _matmul.matmul(x, w) + b
         return y.reshape(y.shape[:-1] + (num_heads, head_dim))
 
     q = project(xq, params["wq"], params["bq"])
     k = project(xkv, params["wk"], params["bk"])
     v = project(xkv, params["wv"], params["bv"])
     out = scaled_dot_product_attention(q, k, v, key_mask=mask, implementation=implementation)
-    out = out.reshape(out.shape[:-2] + (channels,)) @ params["wo"] + params["bo"]
+    out = _matmul.matmul(out.reshape(out.shape[:-2] + (channels,)), params["wo"]) + params["bo"]
     return out.reshape(lead + (t, channels))
 
 
@@ -225,9 +227,21 @@ def blockwise_attention(
         mh = jnp.pad(mh, ((0, 0), (0, s_pad - s)))
     g_fwd = _pick_group(b * h, qb * kb, forward_entries)
     g_bwd = _pick_group(b * h, qb * kb, backward_entries)
-    out = _blockwise_core(qh, kh, vh, mh, (qb, kb, g_fwd, g_bwd))
+    # the matmul dtype is fixed here: the backward pass is traced outside the caller's context
+    out = _blockwise_core(qh, kh, vh, mh, (qb, kb, g_fwd, g_bwd, _matmul.current()))
     out = out[:, :t].reshape(b, h, t, d)
     return jnp.transpose(out, (0, 2, 1, 3)).astype(v.dtype)
+
+
+def _in_dtype(fn, dtype):
+    """fn traced with the given matmul dtype (the custom VJP's passes run outside the caller's
+    ``matmul_dtype`` context)."""
+
+    def wrapped(*args, **kwargs):
+        with _matmul.matmul_dtype(dtype):
+            return fn(*args, **kwargs)
+
+    return wrapped
 
 
 def _groups(x, g):
@@ -236,7 +250,7 @@ def _groups(x, g):
 
 def _block_logits(q_blk, k_blk, m_blk):
     """(G, Tq, D) pre-scaled queries, (G, Sk, D), (G, Sk) bool -> (G, Tq, Sk) masked logits."""
-    s = jnp.einsum("gtd,gsd->gts", q_blk, k_blk)
+    s = _matmul.einsum("gtd,gsd->gts", q_blk, k_blk)
     return jnp.where(m_blk[:, None, :], s, jnp.finfo(s.dtype).min)
 
 
@@ -251,7 +265,7 @@ def _forward_group(qg, kg, vg, mg, qb, kb):
             m_blk = jnp.max(s, axis=-1)
             m_new = m_blk if m_run is None else jnp.maximum(m_run, m_blk)
             p = jnp.exp(s - m_new[..., None])
-            pv = jnp.einsum("gts,gsd->gtd", p, vg[:, j : j + kb])
+            pv = _matmul.einsum("gts,gsd->gtd", p, vg[:, j : j + kb])
             if m_run is None:
                 l_run, acc = jnp.sum(p, axis=-1), pv
             else:
@@ -275,11 +289,11 @@ def _backward_group(qg, kg, vg, mg, dog, lseg, deltag, qb, kb):
             q_blk, do_blk = qg[:, i : i + qb], dog[:, i : i + qb]
             s = _block_logits(q_blk, k_blk, m_blk)
             p = jnp.exp(s - lseg[:, i : i + qb, None])
-            dp = jnp.einsum("gtd,gsd->gts", do_blk, v_blk)
+            dp = _matmul.einsum("gtd,gsd->gts", do_blk, v_blk)
             ds = p * (dp - deltag[:, i : i + qb, None])
-            dv_i = jnp.einsum("gts,gtd->gsd", p, do_blk)
-            dk_i = jnp.einsum("gts,gtd->gsd", ds, q_blk)
-            dq_i = jnp.einsum("gts,gsd->gtd", ds, k_blk)
+            dv_i = _matmul.einsum("gts,gtd->gsd", p, do_blk)
+            dk_i = _matmul.einsum("gts,gtd->gsd", ds, q_blk)
+            dq_i = _matmul.einsum("gts,gsd->gtd", ds, k_blk)
             dv = dv_i if dv is None else dv + dv_i
             dk = dk_i if dk is None else dk + dk_i
             dq[n] = dq_i if dq[n] is None else dq[n] + dq_i
@@ -294,9 +308,9 @@ def _blockwise_core(q, k, v, mask, blocks):
 
 
 def _blockwise_fwd(q, k, v, mask, blocks):
-    qb, kb, g_fwd, _ = blocks
+    qb, kb, g_fwd, _, dtype = blocks
     scale = 1.0 / math.sqrt(q.shape[-1])
-    body = functools.partial(_forward_group, qb=qb, kb=kb)
+    body = functools.partial(_in_dtype(_forward_group, dtype), qb=qb, kb=kb)
     out, lse = lax.map(
         lambda a: body(*a),
         (_groups(q * scale, g_fwd), _groups(k, g_fwd), _groups(v, g_fwd), _groups(mask, g_fwd)),
@@ -306,11 +320,11 @@ def _blockwise_fwd(q, k, v, mask, blocks):
 
 
 def _blockwise_bwd(blocks, res, dout):
-    qb, kb, _, g = blocks
+    qb, kb, _, g, dtype = blocks
     q, k, v, mask, out, lse = res
     scale = 1.0 / math.sqrt(q.shape[-1])
     delta = jnp.sum(dout * out, axis=-1)  # rowsum(dO * O) = rowsum(P * dP)
-    body = functools.partial(_backward_group, qb=qb, kb=kb)
+    body = functools.partial(_in_dtype(_backward_group, dtype), qb=qb, kb=kb)
     args = (q * scale, k, v, mask, dout, lse, delta)
     dq, dk, dv = lax.map(lambda a: body(*a), tuple(_groups(x, g) for x in args))
     # s = (scale q) k^T: dQ = scale * dS K, dK = dS^T (scale q)

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from compose_jax.models import _matmul
 from compose_jax.models.completion import KeypointCompletion
 from compose_jax.models.config import ComPoseConfig
 from compose_jax.models.image_encoder import build_image_encoder, gather_pixel_features
@@ -132,6 +133,11 @@ class ComPose(nnx.Module):
         """
         cfg = self.config
         _check_inputs(cfg, points, category, rgb, choose, image_features)
+        with _matmul.matmul_dtype(cfg.matmul_dtype):
+            return self._forward(points, category, rgb, choose, image_features)
+
+    def _forward(self, points, category, rgb, choose, image_features):
+        cfg = self.config
         centroid = jnp.mean(points, axis=1)
         pc = points - centroid[:, None, :]
         feats = self.backbone(pc)
@@ -143,7 +149,7 @@ class ComPose(nnx.Module):
                 feats = jnp.concatenate([feats, image_features], axis=-1)
         with jax.named_scope("encoder"):
             if self.project is not None:
-                feats = self.project(feats)
+                feats = _matmul.linear(self.project, feats)
             with jax.named_scope("pe"):
                 feats = feats + self.point_pe(pc)
             for block in self.encoder:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from compose_jax.models._matmul import MATMUL_DTYPES
+
 COMPLETION_STRATEGIES = ("progressive", "static_query", "pointr", "adapointr", "partial_instance")
 NOCS_HEADS = ("regression", "bins")
 SIZE_SOURCES = ("completion", "nocs")
@@ -55,6 +57,9 @@ class ComPoseConfig:
     num_encoder_layers: int = 2
     num_decoder_layers: int = 2
     attention_impl: str = "auto"  # attention.IMPLEMENTATIONS
+    # "bfloat16": every dense product with bfloat16 operands and float32 accumulation (opt-in,
+    # AMX / tensor cores; docs/performance.md has its speed and accuracy effect)
+    matmul_dtype: str = "float32"
     # --- keypoint-based progressive completion ----------------------------------------------
     completion: str = "progressive"  # COMPLETION_STRATEGIES
     selection: bool = True  # score + top-k; False: C_kpt = concat(C_miss, C_vis)
@@ -85,6 +90,7 @@ class ComPoseConfig:
         _check_choice("completion", self.completion, COMPLETION_STRATEGIES)
         _check_choice("nocs_head", self.nocs_head, NOCS_HEADS)
         _check_choice("size_from", self.size_from, SIZE_SOURCES)
+        _check_choice("matmul_dtype", self.matmul_dtype, MATMUL_DTYPES)
         n_levels = len(self.sa_centers)
         for name in ("sa_radii", "sa_mlps", "fp_mlps"):
             if len(getattr(self, name)) != n_levels:

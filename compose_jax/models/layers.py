@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from compose_jax.models import _matmul
 from compose_jax.models.attention import multi_head_attention
 
 
@@ -57,7 +58,7 @@ class MLP(nnx.Module):
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
         for i, layer in enumerate(self.layers):
-            x = layer(x)
+            x = _matmul.linear(layer, x)
             if i < len(self.layers) - 1 or self.final_activation:
                 x = jax.nn.relu(x)
         return x.reshape(*lead, x.shape[-1])

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from compose_jax.models._matmul import linear, matmul
 from compose_jax.ops import (
     ball_query,
     gather_points,
@@ -21,11 +22,6 @@ from compose_jax.ops import (
     sample_farthest_points,
     three_nn_weights,
 )
-
-
-def _rows(x: jax.Array, w: jax.Array) -> jax.Array:
-    """x (..., C) @ w (C, D) on 2-D rows (XLA CPU picks good layouts for 2-D dots)."""
-    return (x.reshape(-1, x.shape[-1]) @ w).reshape(*x.shape[:-1], w.shape[-1])
 
 
 @jax.custom_vjp
@@ -106,8 +102,8 @@ class SharedMLP(nnx.Module):
         """x: (..., in_features) float -> (..., widths[-1]); BN statistics over all leading axes."""
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
-        for linear, norm in zip(self.linears, self.norms):
-            x = _bn_relu(norm, linear(x))
+        for layer, norm in zip(self.linears, self.norms):
+            x = _bn_relu(norm, linear(layer, x))
         return x.reshape(*lead, x.shape[-1])
 
     def after_first_product(self, z: jax.Array) -> jax.Array:
@@ -115,8 +111,8 @@ class SharedMLP(nnx.Module):
         remaining layers. ``mlp(x) == mlp.after_first_product(x @ W1)``."""
         lead = z.shape[:-1]
         x = _bn_relu(self.norms[0], z.reshape(-1, z.shape[-1]))
-        for linear, norm in zip(self.linears[1:], self.norms[1:]):
-            x = _bn_relu(norm, linear(x))
+        for layer, norm in zip(self.linears[1:], self.norms[1:]):
+            x = _bn_relu(norm, linear(layer, x))
         return x.reshape(*lead, x.shape[-1])
 
 
@@ -202,9 +198,9 @@ class SetAbstractionMSG(nnx.Module):
                 # by the radius (docs/design.md).
                 w1 = mlp.linears[0].kernel[...]
                 rel = gather_points(xyz, nb.idx) - centers[:, :, None, :]
-                z = _rows(rel, w1[:3])
+                z = matmul(rel, w1[:3])
                 if features is not None:
-                    z = z + gather_points(_rows(features, w1[3:]), nb.idx)
+                    z = z + gather_points(matmul(features, w1[3:]), nb.idx)
             with jax.named_scope("mlp"):
                 h = mlp.after_first_product(z)  # (B, M, K, C)
             with jax.named_scope("pool"):
@@ -238,9 +234,9 @@ class FeaturePropagation(nnx.Module):
         idx, w = three_nn_weights(fine_xyz, coarse_xyz)
         w1 = self.mlp.linears[0].kernel[...]
         c = coarse_features.shape[-1]
-        z = interpolate_with(_rows(coarse_features, w1[:c]), idx, w)
+        z = interpolate_with(matmul(coarse_features, w1[:c]), idx, w)
         if fine_features is not None:
-            z = z + _rows(fine_features, w1[c:])
+            z = z + matmul(fine_features, w1[c:])
         return self.mlp.after_first_product(z)
 
 

@@ -27,17 +27,16 @@ from __future__ import annotations
 import jax
 from flax import nnx
 
+from compose_jax.models._matmul import matmul
 from compose_jax.models.attention import scaled_dot_product_attention
 from compose_jax.models.layers import MLP, CrossAttentionBlock, PositionEmbedding
 from compose_jax.ops import Neighbors, gather_points, knn_points
 
 
 def _rows(x, w, b=None):
-    """x (..., C) @ w (C, D) [+ b (D,)] on 2-D rows (XLA CPU lays 2-D dots out best)."""
-    y = x.reshape(-1, x.shape[-1]) @ w
-    if b is not None:
-        y = y + b
-    return y.reshape(*x.shape[:-1], w.shape[-1])
+    """x (..., C) @ w (C, D) [+ b (D,)] (``_matmul.matmul``: 2-D rows, current matmul dtype)."""
+    y = matmul(x, w)
+    return y if b is None else y + b
 
 
 def _kb(linear: nnx.Linear):
