@@ -75,7 +75,8 @@ def read_metrics(path: str) -> list[dict]:
 
 
 def plot_curves(metrics_path: str, png_path: str) -> None:
-    """Training curves from metrics.jsonl: train/val loss, each loss term, grad norm and lr."""
+    """Training curves from metrics.jsonl: train/val loss, each loss term, grad norm and lr, and
+    the validation rotation error per category when metrics.jsonl has those rows."""
     if not _is_writer() or not os.path.exists(metrics_path):
         return
     import matplotlib
@@ -107,7 +108,8 @@ def plot_curves(metrics_path: str, png_path: str) -> None:
         pts = [(r["step"], r[key]) for r in rs if r.get(key) is not None]
         return ([p[0] for p in pts], [p[1] for p in pts]) if pts else ([], [])
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    per_cat = sorted({k.partition("/")[2] for r in val for k in r if k.startswith("rot_err_deg/")})
+    fig, axes = plt.subplots(1, 4 if per_cat else 3, figsize=(20 if per_cat else 15, 4))
     ax = axes[0]
     ax.plot(*series(train, "loss"), label="train")
     if val:
@@ -126,6 +128,14 @@ def plot_curves(metrics_path: str, png_path: str) -> None:
     twin = ax.twinx()
     twin.plot(*series(train, "lr"), color="tab:orange", label="lr")
     twin.set_ylabel("lr")
+    if per_cat:
+        ax = axes[3]
+        ax.plot(*series(val, "rot_err_deg"), "k-", lw=2, label="mean")
+        for name in per_cat:
+            ax.plot(*series(val, f"rot_err_deg/{name}"), ".-", lw=1, label=name)
+        ax.set(title="val rotation error (deg)", xlabel="step", yscale="log")
+        ax.axhline(5.0, color="grey", lw=0.8, ls=":")
+        ax.legend(fontsize=7)
     fig.tight_layout()
     tmp = png_path + ".tmp.png"
     fig.savefig(tmp, dpi=90)

@@ -78,7 +78,8 @@ def stop_on_signals(signums=(signal.SIGTERM, signal.SIGINT)):
 
 
 def _validate(eval_step, state, make_val_iter, place_batch, num_batches) -> dict:
-    """Mean of each per-example sum over the validation batches."""
+    """Mean of each per-example sum over the validation batches; a per-category key
+    ("rot_err_deg/mug") is averaged over that category's examples ("n/mug", kept as a count)."""
     sums: dict[str, float] = {}
     count = 0
     for i, batch in enumerate(make_val_iter()):
@@ -89,7 +90,15 @@ def _validate(eval_step, state, make_val_iter, place_batch, num_batches) -> dict
         count += n
         for k, v in out.items():
             sums[k] = sums.get(k, 0.0) + float(v)
-    return {k: v / max(count, 1.0) for k, v in sums.items()} | {"examples": count}
+    out = {}
+    for k, v in sums.items():
+        if k.startswith("n/"):  # per-category counts stay counts
+            out[k] = v
+            continue
+        metric, _, category = k.partition("/")
+        n = sums.get(f"n/{category}", 0.0) if category else count
+        out[k] = v / n if n else float("nan")  # written as null: no example of that category
+    return out | {"examples": count}
 
 
 def _progress(total: int, initial: int, enabled: bool):

@@ -123,8 +123,15 @@ def _loss_fn(model, batch, key, *, kwargs):
     return compose_loss(output, batch, **kwargs)
 
 
-def _eval_fn(model, batch, *, kwargs, symmetric):
-    """Per-example validation metrics: losses, pose errors, accuracy at 5°2cm / 10°5cm, CD."""
+# per-category validation rows: "<metric>/<category>", averaged over "n/<category>" examples
+_PER_CATEGORY = ("rot_err_deg", "trans_err_cm", "acc_5deg_2cm", "acc_10deg_5cm")
+
+
+def _eval_fn(model, batch, *, kwargs, symmetric, category_names=()):
+    """Per-example validation metrics: losses, pose errors, accuracy at 5°2cm / 10°5cm, CD;
+    with `category_names`, also each of `_PER_CATEGORY` masked to one category ("rot_err_deg/mug")
+    and that category's indicator ("n/mug"), which `_train_loop._validate` turns into means over
+    the category's examples."""
     out = model(
         batch["points"], batch["category"], rgb=batch.get("rgb"), choose=batch.get("choose")
     )
@@ -141,7 +148,7 @@ def _eval_fn(model, batch, *, kwargs, symmetric):
     rot_deg = jnp.degrees(rot)
     trans_cm = 100.0 * jnp.linalg.norm(out.translation - batch["translation"], axis=-1)
     cd = ops.chamfer_distance(out.p_com, batch["model_obs"], squared=True).distance
-    return {
+    metrics = {
         "loss": total,
         **terms,
         "rot_err_deg": rot_deg,
@@ -151,6 +158,21 @@ def _eval_fn(model, batch, *, kwargs, symmetric):
         "scale_rel_err": jnp.abs(out.scale / batch["scale"] - 1.0),
         "cd_x1e3": 1e3 * cd,
     }
+    for c, name in enumerate(category_names):
+        is_c = (cat == c).astype(jnp.float32)
+        metrics[f"n/{name}"] = is_c
+        for key in _PER_CATEGORY:
+            metrics[f"{key}/{name}"] = metrics[key].astype(jnp.float32) * is_c
+    return metrics
+
+
+def _category_names(config: ml_collections.ConfigDict) -> tuple[str, ...]:
+    """Names of the model's categories for the per-category validation rows."""
+    from compose_jax.data._constants import CATEGORIES, HOUSECAT_CATEGORIES
+
+    names = HOUSECAT_CATEGORIES if config.data.dataset == "housecat6d" else CATEGORIES
+    n = int(config.model.num_categories)
+    return tuple(names[:n]) if len(names) >= n else tuple(f"category{i}" for i in range(n))
 
 
 def _json_config(config: ml_collections.ConfigDict) -> dict:
@@ -193,7 +215,9 @@ def build_trainer(config: ml_collections.ConfigDict) -> Trainer:
         seed=config.seed,
         mesh=mesh,
     )
-    eval_fn = functools.partial(_eval_fn, kwargs=kwargs, symmetric=symmetric)
+    eval_fn = functools.partial(
+        _eval_fn, kwargs=kwargs, symmetric=symmetric, category_names=_category_names(config)
+    )
     eval_step = make_eval_step(graphdef, eval_fn, mesh=mesh)
     return Trainer(mesh, graphdef, state, train_step, eval_step)
 

@@ -156,3 +156,36 @@ def test_bad_loop_arguments_raise(tmp_path):
             config_dict={},
             log_every=0,
         )
+
+
+def test_validate_averages_per_category_rows_over_their_own_examples():
+    from compose_jax._train_loop import _validate
+
+    # two batches: rot errors [10, 20 | mug, laptop] and [30 | mug]; the bowl never appears
+    batches = [
+        {
+            "rot_err_deg": 30.0,
+            "rot_err_deg/mug": 10.0,
+            "rot_err_deg/laptop": 20.0,
+            "rot_err_deg/bowl": 0.0,
+            "n/mug": 1.0,
+            "n/laptop": 1.0,
+            "n/bowl": 0.0,
+            "count": 2.0,
+        },
+        {
+            "rot_err_deg": 30.0,
+            "rot_err_deg/mug": 30.0,
+            "rot_err_deg/laptop": 0.0,
+            "rot_err_deg/bowl": 0.0,
+            "n/mug": 1.0,
+            "n/laptop": 0.0,
+            "n/bowl": 0.0,
+            "count": 1.0,
+        },
+    ]
+    out = _validate(lambda state, b: dict(b), None, lambda: iter(batches), lambda b: b, 0)
+    assert out["examples"] == 3 and out["rot_err_deg"] == 20.0
+    assert out["rot_err_deg/mug"] == 20.0 and out["rot_err_deg/laptop"] == 20.0
+    assert out["n/mug"] == 2.0 and out["n/laptop"] == 1.0
+    assert np.isnan(out["rot_err_deg/bowl"])  # no example: written as null, not 0

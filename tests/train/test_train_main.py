@@ -63,6 +63,14 @@ def test_run_writes_everything_and_loads(trained):
         train_rows[0]
     )
     assert {"rot_err_deg", "trans_err_cm", "acc_5deg_2cm", "cd_x1e3"} <= set(val[0])
+    # per-category rows: counts add up to the examples, and their weighted mean is the mean
+    counts = {k[2:]: v for k, v in val[0].items() if k.startswith("n/")}
+    assert set(counts) == {"bottle", "bowl", "camera", "can", "laptop", "mug"}
+    assert sum(counts.values()) == val[0]["examples"] > 0
+    seen = {c: n for c, n in counts.items() if n}
+    mean = sum(val[0][f"rot_err_deg/{c}"] * n for c, n in seen.items()) / sum(seen.values())
+    np.testing.assert_allclose(mean, val[0]["rot_err_deg"], rtol=1e-5)
+    assert all(val[0][f"rot_err_deg/{c}"] is None for c, n in counts.items() if not n)
     counts = [r["skipped_instances"] for r in train_rows]  # data-side skips, cumulative
     assert all(isinstance(c, int) and c >= 0 for c in counts) and counts == sorted(counts)
     assert all(np.isfinite(r["loss"]) for r in train_rows)
