@@ -94,7 +94,8 @@ def chamfer_distance(
 
     Returns:
       Chamfer(distance, x_to_y, y_to_x), each (B,). A direction whose source or target has no
-      valid point contributes 0.
+      valid point contributes 0; this includes a side with no points at all (N = 0 or M = 0),
+      which gives 0 for both directions (and a zero gradient).
     """
     b, n, _ = check_points("x", x)
     _, m, _ = check_points("y", y, batch=b)
@@ -105,6 +106,9 @@ def chamfer_distance(
     block = (
         _auto_block(b, n, m) if block_size is None else check_positive_int("block_size", block_size)
     )
+    if n == 0 or m == 0:  # static: an empty side makes both directions 0 (nothing to search)
+        zero = jnp.zeros((b,), dtype)
+        return Chamfer(distance=zero, x_to_y=zero, y_to_x=zero)
     block = min(block, n)
     # The search compares exact coordinate differences (no |a|^2 + |b|^2 - 2ab expansion), so
     # it needs no re-centring; it is not differentiated (the distances are recomputed below).

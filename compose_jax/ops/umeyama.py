@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from compose_jax.ops._types import Similarity
@@ -80,11 +81,15 @@ def umeyama(
     otherwise whatever the SVD returns; the scale stays finite and is 0 when the weighted source
     variance is <= ``eps`` (e.g. all weights 0 or all source points equal), in which case
     ``translation`` is the weighted ``dst`` mean (0 if all weights are 0). Gradients stay finite.
+    Non-finite input gives a non-finite fit: a NaN source variance is not taken for a small one.
 
     Args:
       src: (B, N, 3) float, source points (e.g. NOCS coordinates).
       dst: (B, N, 3) float, corresponding target points (e.g. camera-frame points).
       weights: optional (B, N) float or bool, non-negative per-pair weights (a mask works).
+        Concrete weights (outside jit) with a negative or NaN entry are a ValueError naming
+        it; under jit they cannot be checked, and an example holding a negative weight gets a
+        NaN rotation, translation and scale (a NaN weight already makes its fit NaN).
       with_scale: static bool; False fixes scale to 1 (rigid fit).
       eps: variance floor below which the scale is 0.
 
@@ -94,9 +99,12 @@ def umeyama(
     b, n, _ = check_points("src", src)
     check_points("dst", dst, batch=b, count=n)
     dtype = jnp.result_type(src, dst)
+    negative = None
     if weights is None:
         weights = jnp.ones((b, n), dtype)
-    check_array("weights", weights, (b, n))
+    else:
+        check_array("weights", weights, (b, n))
+        negative = _check_weights(weights, dtype)
     w = jnp.asarray(weights).astype(dtype)
     total = jnp.sum(w, axis=1)
     wn = w / jnp.where(total > 0, total, 1.0)[:, None]  # normalised weights, all 0 if total == 0
@@ -107,9 +115,31 @@ def umeyama(
     rotation, trace = procrustes(cov)
     if with_scale:
         var = jnp.einsum("bn,bnc,bnc->b", wn, xs, xs, precision=_HI)
-        ok = var > eps
-        scale = jnp.where(ok, trace / jnp.where(ok, var, 1.0), 0.0)
+        # written as "not small" so that a NaN variance (NaN input) gives a NaN scale, not 0
+        small = var <= eps
+        scale = jnp.where(small, 0.0, trace / jnp.where(small, 1.0, var))
     else:
         scale = jnp.ones((b,), dtype)
     translation = mu_d - scale[:, None] * jnp.einsum("bij,bj->bi", rotation, mu_s, precision=_HI)
+    if negative is not None:  # traced negative weights: NaN for the examples holding one
+        nan = jnp.asarray(jnp.nan, dtype)
+        rotation = jnp.where(negative[:, None, None], nan, rotation)
+        translation = jnp.where(negative[:, None], nan, translation)
+        scale = jnp.where(negative, nan, scale)
     return Similarity(rotation=rotation, translation=translation, scale=scale)
+
+
+def _check_weights(weights, dtype):
+    """ValueError for concrete negative or NaN weights; (B,) bool "holds a negative weight"
+    (None for boolean weights) for the traced case."""
+    if jnp.result_type(weights) == jnp.bool_:
+        return None
+    if not isinstance(weights, jax.core.Tracer):
+        wv = np.asarray(weights)
+        bad = np.isnan(wv) | (wv < 0)
+        if bad.any():
+            i, j = (int(k[0]) for k in np.nonzero(bad))
+            raise ValueError(
+                f"weights must be non-negative and not NaN, got weights[{i}, {j}] = {float(wv[i, j])}"
+            )
+    return jnp.any(jnp.asarray(weights).astype(dtype) < 0, axis=1)

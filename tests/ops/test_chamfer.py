@@ -142,3 +142,18 @@ def test_errors(kwargs, match):
     args = dict(x=x, y=y) | kwargs
     with pytest.raises(ValueError, match=match):
         ops.chamfer_distance(args.pop("x"), args.pop("y"), **args)
+
+
+@pytest.mark.parametrize("n, m", [(0, M), (N, 0), (0, 0)])
+@pytest.mark.parametrize("squared", [True, False])
+def test_an_empty_side_gives_zero(n, m, squared):
+    # Regression: a side with no points at all raised inside jax (ZeroDivisionError / argmin of
+    # an empty sequence) although an empty side is documented to make the direction 0.
+    x, y = _clouds(8, n=n, m=m)
+    for fn in (ops.chamfer_distance, chamfer):
+        out = fn(x, y, squared=squared)
+        for value in out:
+            np.testing.assert_array_equal(value, np.zeros(B, np.float32))
+    gx, gy = jax.grad(lambda a, b: ops.chamfer_distance(a, b).distance.sum(), (0, 1))(x, y)
+    assert gx.shape == x.shape and gy.shape == y.shape
+    assert not np.any(gx) and not np.any(gy)

@@ -299,3 +299,27 @@ def test_three_nn_interpolate_check_grads_float64():
 def test_errors(call, match):
     with pytest.raises(ValueError, match=match):
         call(_cloud(21))
+
+
+def test_fps_one_nan_point_and_all_non_finite_clouds():
+    # Regression (issue 12): "one NaN point makes FPS return index 0 in every slot". Non-finite
+    # points are excluded like masked ones; this pins it for a single NaN, with the kernel's
+    # small-norm skip, and for a cloud with no finite point at all (start_index everywhere).
+    pts = _cloud(13)
+    pts[0, 3, 1] = np.nan
+    keep = np.ones((B, N), bool)
+    keep[0, 3] = False
+    for skip in (False, True):
+        idx = np.asarray(fps(pts, M, skip_small_norm=skip)[0])
+        assert len(set(idx[0])) == M and 3 not in idx[0]
+        np.testing.assert_array_equal(
+            idx, np.asarray(fps(pts, M, mask=keep, skip_small_norm=skip)[0])
+        )
+    pts[2] = np.nan
+    idx, sampled = fps(pts, M, start_index=4)
+    assert (np.asarray(idx[2]) == 4).all() and np.isnan(np.asarray(sampled[2])).all()
+
+
+def test_fps_on_an_empty_cloud_says_so():
+    with pytest.raises(ValueError, match=r"points must hold at least one point per cloud"):
+        ops.sample_farthest_points(np.zeros((2, 0, 3), np.float32), 4)

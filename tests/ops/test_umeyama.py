@@ -191,3 +191,40 @@ def test_degenerate_input_is_finite_and_documented():
 def test_errors(args, match):
     with pytest.raises(ValueError, match=match):
         ops.umeyama(*args[:2], weights=args[2] if len(args) > 2 else None)
+
+
+def test_concrete_negative_or_nan_weights_are_rejected():
+    # Regression (issue 12): negative weights were accepted silently.
+    src, dst = np.zeros((2, 5, 3), np.float32), np.zeros((2, 5, 3), np.float32)
+    w = np.ones((2, 5), np.float32)
+    w[1, 2] = -0.5
+    for weights in (w, jnp.asarray(w)):
+        with pytest.raises(ValueError, match=r"non-negative.*weights\[1, 2\] = -0.5"):
+            ops.umeyama(src, dst, weights=weights)
+    w[1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"weights\[1, 2\] = nan"):
+        ops.umeyama(src, dst, weights=w)
+    ops.umeyama(src, dst, weights=np.ones((2, 5), bool))  # masks are fine
+
+
+def test_traced_negative_weights_give_nan_for_their_example():
+    rot, t, s = _similarity(3)
+    src = np.random.default_rng(4).normal(size=(B, N, 3)) * 0.3
+    dst = _apply(rot, t, s, src).astype(np.float32)
+    src = src.astype(np.float32)
+    w = np.ones((B, N), np.float32)
+    good = fit(src, dst, weights=w)
+    w[1, 0] = -1.0
+    bad = fit(src, dst, weights=w)  # traced under jit: no check possible, NaN instead
+    for got, want in zip(bad, good):
+        got, want = np.asarray(got), np.asarray(want)
+        assert np.isnan(got[1]).all()
+        np.testing.assert_array_equal(np.delete(got, 1, axis=0), np.delete(want, 1, axis=0))
+
+
+def test_nan_source_gives_nan_scale_not_zero():
+    # A NaN source variance used to fail `var > eps` and report scale 0 (a plausible number).
+    src = np.random.default_rng(5).normal(size=(2, N, 3)).astype(np.float32)
+    src[0, 2, 0] = np.nan
+    out = fit(src, src)
+    assert np.isnan(np.asarray(out.scale[0])) and np.isfinite(np.asarray(out.scale[1]))
