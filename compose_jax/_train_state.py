@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import nnx
 
@@ -79,8 +81,9 @@ def make_schedule(
         raise ValueError(
             f"warmup_steps must be in [0, total_steps={total_steps}), got {warmup_steps}"
         )
-    if learning_rate <= 0:
-        raise ValueError(f"learning_rate must be > 0, got {learning_rate}")
+    f32_max = float(np.finfo(np.float32).max)
+    if not (math.isfinite(learning_rate) and 0 < learning_rate <= f32_max):  # 1e39: inf in f32
+        raise ValueError(f"learning_rate must be finite (in float32) and > 0, got {learning_rate}")
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
         peak_value=learning_rate,

@@ -22,7 +22,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from compose_jax._train_state import TrainState
 
-__all__ = ["LossFn", "make_eval_step", "make_train_step", "replicate", "step_key"]
+__all__ = [
+    "LossFn",
+    "all_finite",
+    "make_eval_step",
+    "make_train_step",
+    "max_abs",
+    "replicate",
+    "step_key",
+]
 
 LossFn = Callable[[nnx.Module, dict, jax.Array], tuple[jax.Array, dict]]
 
@@ -41,6 +49,24 @@ def _mean_terms(terms: dict) -> dict:
     return {name: jnp.mean(value) for name, value in terms.items()}
 
 
+def _float_leaves(tree: Any) -> list[jax.Array]:
+    return [x for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+
+
+def all_finite(*trees: Any) -> jax.Array:
+    """() bool: every floating leaf of every tree is free of NaN and inf."""
+    flags = [jnp.all(jnp.isfinite(x)) for t in trees for x in _float_leaves(t)]
+    return jnp.all(jnp.stack(flags)) if flags else jnp.asarray(True)
+
+
+def max_abs(tree: Any) -> jax.Array:
+    """() float32: the largest |x| over the floating leaves of `tree` (NaN if any is NaN)."""
+    leaves = _float_leaves(tree)
+    if not leaves:
+        return jnp.asarray(0.0, jnp.float32)
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(x)).astype(jnp.float32) for x in leaves]))
+
+
 def make_train_step(
     graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
@@ -50,6 +76,7 @@ def make_train_step(
     seed: int,
     mesh: Mesh,
     wrap: Callable | None = None,
+    max_abs_param: float | None = None,
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """The one jitted `(state, batch) -> (state, metrics)` function.
 
@@ -57,10 +84,13 @@ def make_train_step(
     all in one XLA program. The state is replicated on `mesh` and donated; the batch is expected
     sharded along "data" (the gradient all-reduce is inserted by XLA's sharding propagation).
 
-    A step whose loss or global gradient norm is not finite changes nothing but the counters:
-    params, optimiser state and statistics keep their old values (`jnp.where`), `step` advances
-    (so the data and key sequences stay aligned), `nonfinite_streak` grows by one and resets on the
-    next good step. The caller decides when a streak is too long.
+    A step whose loss or global gradient norm is not finite, or whose *result* is not (a NaN or
+    inf in the new params, BatchNorm statistics or optimiser state, e.g. from an overflowing
+    learning rate), or whose new params exceed `max_abs_param` in absolute value (a diverging
+    run), changes nothing but the counters: params, optimiser state and statistics keep their old
+    values (`jnp.where`), `step` advances (so the data and key sequences stay aligned),
+    `nonfinite_streak` grows by one and resets on the next good step. The caller decides when a
+    streak is too long.
 
     Args:
       graphdef: the model's static structure (from `create_train_state`).
@@ -71,6 +101,8 @@ def make_train_step(
       mesh: the device mesh; the state keeps a replicated sharding on it.
       wrap: optional function wrapper applied before `jax.jit` (tests use
         `chex.assert_max_traces(n=1)`).
+      max_abs_param: a step leaving any parameter with |value| above this is skipped like a
+        non-finite one; None or 0: only finiteness is checked.
 
     Returns:
       step(state, batch) -> (new_state, metrics); metrics are () float32 arrays: `loss`, every loss
@@ -90,9 +122,12 @@ def make_train_step(
         (loss, (terms, new_rest)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         with jax.named_scope("optimizer"):
             grad_norm = optax.tree.norm(grads)
-            ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
             updates, new_opt = tx.update(grads, state.opt_state, state.params)
             new_params = optax.apply_updates(state.params, updates)
+            ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+            ok = ok & all_finite(new_params, new_rest, new_opt)
+            if max_abs_param:
+                ok = ok & (max_abs(new_params) <= max_abs_param)
 
         def keep_if_bad(new, old):
             return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)

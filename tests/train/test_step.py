@@ -121,3 +121,47 @@ def test_schedule_shape_and_errors():
         make_schedule(learning_rate=1e-3, total_steps=10, warmup_steps=10)
     with pytest.raises(ValueError, match="learning_rate"):
         make_schedule(learning_rate=0.0, total_steps=10, warmup_steps=1)
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+@pytest.mark.parametrize("lr", [1e39, 1e9], ids=["lr1e39_inf", "lr1e9_huge"])
+def test_step_with_nonfinite_or_diverging_update_is_skipped(lr):
+    # the loss and gradients are finite here: only the *update* overflows (1e39 is inf in
+    # float32: the new params are NaN/inf) or blows the params up to ~1e9 (finite but diverged)
+    mesh = make_mesh(1)
+    schedule = optax.constant_schedule(lr)
+    tx = make_optimizer(schedule)
+    graphdef, state = create_train_state(TinyNet(rngs=nnx.Rngs(0)), tx)
+    state = replicate(state, mesh)
+    step = make_train_step(graphdef, tx, tiny_loss, schedule, seed=0, mesh=mesh, max_abs_param=1e6)
+    it, place = SyntheticIterator(B), placer(mesh)
+    before = jax.device_get(state)
+    for i in range(3):
+        state, m = step(state, place(next(it)))
+        assert np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"]), "only the update is bad"
+        assert float(m["skipped"]) == 1.0 and int(m["nonfinite_streak"]) == i + 1
+    after = jax.device_get(state)
+    chex.assert_trees_all_equal(before.params, after.params)
+    chex.assert_trees_all_equal(before.rest, after.rest)
+    chex.assert_trees_all_equal(before.opt_state, after.opt_state)
+    assert int(after.nonfinite_total) == 3 and int(after.step) == 3
+
+
+def test_nonfinite_batchnorm_statistics_are_skipped():
+    # a huge but finite input: the loss is finite only through the BatchNorm normalisation,
+    # while the running variance overflows to inf
+    mesh, state, step = build(1)
+    batch = next(SyntheticIterator(B))
+    batch["x"] = batch["x"] * np.float32(1e19)  # squares to 1e38+: the running variance is inf
+    before = jax.device_get(state)
+    state, m = step(state, placer(mesh)(batch))
+    assert np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"])
+    assert float(m["skipped"]) == 1.0
+    chex.assert_trees_all_equal(before.rest, jax.device_get(state).rest)
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(state)))
+
+
+@pytest.mark.parametrize("lr", [1e39, float("nan"), float("inf"), -1e-3])
+def test_schedule_rejects_nonfinite_and_nonpositive_learning_rates(lr):
+    with pytest.raises(ValueError, match="learning_rate must be finite"):
+        make_schedule(learning_rate=lr, total_steps=10, warmup_steps=1)
