@@ -15,19 +15,88 @@ Orbax writes every step into a temporary directory and renames it only once all 
 disk (`commit_success.txt`), so a process killed at any moment (even `kill -9` in the middle of an
 asynchronous save) leaves only complete checkpoints behind; `latest_step` never reports a
 half-written one. Saves are asynchronous: `save` returns once the device-to-host copy is done.
+
+Integrity: `save` refuses a state with a NaN or inf leaf, and stores a SHA-256 of every array
+leaf (and of the two JSON items) in the step's metadata (`_CHECKPOINT_METADATA`, custom
+metadata); `restore` recomputes them and treats a mismatch like an unreadable step. Without an
+explicit step, `restore` falls back to the newest step that reads and verifies, with a warning
+naming each bad one. Checkpoints written before checksums existed restore unverified; once a
+directory holds a checksummed step (`CHECKSUMS_SINCE` records the first), a later step without
+checksums counts as corrupt.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 import os
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
-__all__ = ["Checkpointer", "abstract_like"]
+__all__ = ["Checkpointer", "CorruptCheckpointError", "abstract_like", "leaf_checksums"]
+
+log = logging.getLogger("compose_jax.checkpoint")
 
 _ITEMS = ("state", "data", "config")
+_MARKER = "CHECKSUMS_SINCE"  # first step saved with checksums (steps from it on must have them)
+
+
+class CorruptCheckpointError(RuntimeError):
+    """A committed checkpoint step cannot be read, or its contents fail their checksums."""
+
+
+def _one_line(err: BaseException, limit: int = 240) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _host_array(x: Any) -> np.ndarray | None:
+    """The value of a leaf on this host, or None when this process cannot see all of it."""
+    if isinstance(x, jax.Array):
+        if x.is_fully_addressable:
+            return np.asarray(jax.device_get(x))
+        if x.is_fully_replicated:
+            return np.asarray(x.addressable_shards[0].data)
+        return None
+    return np.asarray(x)
+
+
+def _digest(arr: np.ndarray) -> str:
+    h = hashlib.sha256(f"{arr.dtype.str}{arr.shape}".encode())
+    h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def _json_digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
+def _host_leaves(tree: Any) -> list[tuple[str, np.ndarray | None]]:
+    return [
+        (jax.tree_util.keystr(path), _host_array(x))
+        for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]
+    ]
+
+
+def leaf_checksums(tree: Any) -> list[list]:
+    """`[[path, sha256 or None], ...]` over `tree`'s leaves in flatten order.
+
+    The digest covers dtype, shape and bytes; None marks a leaf sharded across processes (this
+    process does not hold all of it, so it is neither checked on save nor verified on restore).
+    """
+    return [[path, None if a is None else _digest(a)] for path, a in _host_leaves(tree)]
+
+
+def _nonfinite_leaf(leaves: list[tuple[str, np.ndarray | None]]) -> str | None:
+    """The path of the first floating leaf holding a NaN or inf, or None."""
+    for path, arr in leaves:
+        if arr is not None and np.issubdtype(arr.dtype, np.inexact) and not np.isfinite(arr).all():
+            return path
+    return None
 
 
 def abstract_like(tree: Any) -> Any:
@@ -75,6 +144,7 @@ class Checkpointer:
             create=True,
         )
         self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+        self.restored_step: int | None = None
 
     def latest_step(self) -> int | None:
         """The newest fully committed step on disk, or None."""
@@ -92,8 +162,12 @@ class Checkpointer:
         data_state: dict | None = None,
         config: dict | None = None,
         force: bool = False,
+        allow_nonfinite: bool = False,
     ) -> bool:
         """Start saving `state` at `step`; returns whether a save was started.
+
+        A state with a NaN or inf in a floating leaf is not saved (a warning names the leaf)
+        unless `allow_nonfinite`, so the newest checkpoint on disk is always a finite state.
 
         Args:
           step: the number of training steps the state has taken.
@@ -101,51 +175,228 @@ class Checkpointer:
           data_state: JSON-serialisable position of the training data iterator.
           config: JSON-serialisable config dict stored beside the state.
           force: save even if `step` is not a multiple of `save_every` (end of run, signals).
+          allow_nonfinite: save even a state with NaN or inf leaves.
         """
         step = int(step)
         if not force and step % self.save_every:
             return False
         if step in self._manager.all_steps():
             return False  # e.g. the final save landing on a periodic one
+        leaves = _host_leaves(state)
+        if not allow_nonfinite:
+            bad = _nonfinite_leaf(leaves)
+            if bad is not None:
+                log.warning(
+                    "not saving step %d in %s: leaf %s holds NaN or inf", step, self.directory, bad
+                )
+                return False
+        data_state, config = data_state or {}, config or {}
+        integrity = {
+            "algorithm": "sha256",
+            "state": [[path, None if a is None else _digest(a)] for path, a in leaves],
+            "data": _json_digest(data_state),
+            "config": _json_digest(config),
+        }
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(state),
-            data=ocp.args.JsonSave(data_state or {}),
-            config=ocp.args.JsonSave(config or {}),
+            data=ocp.args.JsonSave(data_state),
+            config=ocp.args.JsonSave(config),
         )
-        return bool(self._manager.save(step, args=args, force=True))
+        started = bool(
+            self._manager.save(
+                step, args=args, force=True, custom_metadata={"integrity": integrity}
+            )
+        )
+        marker = os.path.join(self.directory, _MARKER)
+        if started and jax.process_index() == 0 and not os.path.exists(marker):
+            with open(marker, "w") as f:
+                f.write(f"{step}\n")
+        return started
 
-    def restore(self, target: Any, step: int | None = None) -> tuple[Any, dict, dict]:
-        """Restore (state, data_state, config) at `step` (default: the latest).
+    def restore(
+        self, target: Any, step: int | None = None, *, set_aside_bad: bool = False
+    ) -> tuple[Any, dict, dict]:
+        """Restore (state, data_state, config) at `step`, verified against its checksums.
+
+        Without `step`, the newest step that reads and verifies is used: each newer step that
+        fails is named in a warning (and, with `set_aside_bad`, renamed to `<step>.corrupt` so
+        that new saves can reuse its number). `restored_step` holds the step restored.
 
         Args:
           target: the state pytree to restore into: live arrays or ShapeDtypeStructs; the result
             has its structure, dtypes and shardings.
-          step: which committed step; None for the latest.
+          step: which committed step; None for the newest restorable one.
+          set_aside_bad: move unreadable steps out of the way (training does; readers do not).
 
         Raises:
           FileNotFoundError: there is no committed checkpoint (or not that step) in `directory`.
+          CorruptCheckpointError: `step` (or, without it, every step) is unreadable or corrupt.
         """
-        step = self.latest_step() if step is None else int(step)
-        if step is None or step not in self._manager.all_steps():
+        if step is not None:
+            step = self._check_step(step)
+            out = self._restore_verified(target, step)
+            self.restored_step = step
+            return out
+        steps = self.all_steps()
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {self.directory} (no committed steps)")
+        bad: list[tuple[int, str]] = []
+        for candidate in reversed(steps):
+            try:
+                out = self._restore_verified(target, candidate)
+            except CorruptCheckpointError as err:
+                bad.append((candidate, str(err)))
+                log.warning("%s; trying an older step", err)
+                continue
+            if bad:
+                log.warning(
+                    "restored step %d of %s instead of the newer unreadable step(s) %s",
+                    candidate,
+                    self.directory,
+                    [b for b, _ in bad],
+                )
+                if set_aside_bad:
+                    self.set_aside([b for b, _ in bad], "corrupt")
+            self.restored_step = candidate
+            return out
+        raise CorruptCheckpointError(
+            f"no restorable checkpoint in {self.directory}: "
+            + "; ".join(reason for _, reason in bad)
+        )
+
+    def read_config(self, step: int | None = None) -> dict:
+        """The config dict stored with `step` (default: the newest step whose config reads and
+        verifies) without touching the state."""
+        if step is not None:
+            return self._read_config_verified(self._check_step(step))
+        steps = self.all_steps()
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {self.directory} (no committed steps)")
+        errors = []
+        for candidate in reversed(steps):
+            try:
+                return self._read_config_verified(candidate)
+            except CorruptCheckpointError as err:
+                log.warning("%s; trying an older step", err)
+                errors.append(str(err))
+        raise CorruptCheckpointError(
+            f"no readable config in {self.directory}: " + "; ".join(errors)
+        )
+
+    def set_aside(self, steps: list[int], why: str) -> list[str]:
+        """Rename step folders to `<step>.<why>[.n]` (host 0), so they are no checkpoints any more
+        and a new save may reuse the number; returns the new paths."""
+        moved = []
+        for step in steps:
+            src = os.path.join(self.directory, str(int(step)))
+            dst, n = f"{src}.{why}", 0
+            while os.path.exists(dst):
+                n += 1
+                dst = f"{src}.{why}.{n}"
+            if jax.process_index() == 0 and os.path.isdir(src):
+                os.rename(src, dst)
+                log.warning("moved checkpoint step %d aside to %s", step, dst)
+            moved.append(dst)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(f"checkpoint_set_aside_{why}")
+        self._manager.reload()
+        return moved
+
+    def _check_step(self, step: int) -> int:
+        step = int(step)
+        if step not in self._manager.all_steps():
             raise FileNotFoundError(
-                f"no checkpoint{'' if step is None else f' for step {step}'} in {self.directory}"
+                f"no checkpoint for step {step} in {self.directory}"
                 f" (committed steps: {self.all_steps()})"
             )
+        return step
+
+    def _integrity(self, step: int) -> dict | None:
+        """The checksums saved with `step`, or None for a checkpoint written without them."""
+        try:
+            custom = self._manager.metadata(step).custom_metadata or {}
+        except Exception as err:  # noqa: BLE001  (an unreadable metadata file: a corrupt step)
+            raise CorruptCheckpointError(
+                f"checkpoint step {step} in {self.directory}: unreadable metadata: {_one_line(err)}"
+            ) from err
+        integrity = custom.get("integrity") if isinstance(custom, dict) else None
+        if integrity is None:
+            since = self._checksums_since()
+            if since is not None and step >= since:
+                raise CorruptCheckpointError(
+                    f"checkpoint step {step} in {self.directory} has no checksums although every "
+                    f"step from {since} on was saved with them (metadata missing or damaged)"
+                )
+            log.debug("checkpoint step %d in %s has no checksums: unverified", step, self.directory)
+        return integrity
+
+    def _checksums_since(self) -> int | None:
+        try:
+            with open(os.path.join(self.directory, _MARKER)) as f:
+                return int(f.read().strip())
+        except (OSError, ValueError):
+            return None
+
+    def _restore_verified(self, target: Any, step: int) -> tuple[Any, dict, dict]:
+        integrity = self._integrity(step)
         args = ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract_like(target)),
             data=ocp.args.JsonRestore(),
             config=ocp.args.JsonRestore(),
         )
-        out = self._manager.restore(step, args=args)
-        return out["state"], dict(out["data"] or {}), dict(out["config"] or {})
+        where = f"checkpoint step {step} in {self.directory}"
+        try:
+            out = self._manager.restore(step, args=args)
+        except Exception as err:  # noqa: BLE001  (TensorStore, JSON and missing-item errors alike)
+            raise CorruptCheckpointError(f"{where} cannot be read: {_one_line(err)}") from err
+        state, data, config = out["state"], out["data"], out["config"]
+        if data is None or config is None:
+            missing = [n for n, v in (("data", data), ("config", config)) if v is None]
+            raise CorruptCheckpointError(f"{where} is missing its {missing} item(s)")
+        if integrity is not None:
+            self._verify(where, integrity, state, data, config)
+        return state, dict(data), dict(config)
 
-    def read_config(self, step: int | None = None) -> dict:
-        """The config dict stored with `step` (default: the latest) without touching the state."""
-        step = self.latest_step() if step is None else int(step)
-        if step is None or step not in self._manager.all_steps():
-            raise FileNotFoundError(f"no checkpoint for step {step} in {self.directory}")
-        out = self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
-        return dict(out["config"] or {})
+    def _read_config_verified(self, step: int) -> dict:
+        integrity = self._integrity(step)
+        where = f"checkpoint step {step} in {self.directory}"
+        try:
+            out = self._manager.restore(
+                step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
+            )
+        except Exception as err:  # noqa: BLE001
+            raise CorruptCheckpointError(
+                f"{where}: config cannot be read: {_one_line(err)}"
+            ) from err
+        config = out["config"]
+        if config is None:
+            raise CorruptCheckpointError(f"{where} is missing its config item")
+        if integrity is not None and integrity.get("config") != _json_digest(config):
+            raise CorruptCheckpointError(f"{where}: the config item fails its checksum")
+        return dict(config)
+
+    @staticmethod
+    def _verify(where: str, integrity: dict, state: Any, data: Any, config: Any) -> None:
+        if integrity.get("algorithm") != "sha256":
+            raise CorruptCheckpointError(
+                f"{where}: unknown checksum algorithm {integrity.get('algorithm')!r}"
+            )
+        saved = integrity.get("state") or []
+        restored = leaf_checksums(state)
+        if len(saved) != len(restored):
+            raise CorruptCheckpointError(
+                f"{where}: {len(restored)} array leaves restored, {len(saved)} were saved"
+            )
+        for (_, want), (path, got) in zip(saved, restored):
+            if want is not None and got is not None and want != got:
+                raise CorruptCheckpointError(
+                    f"{where}: array {path} does not match its checksum (corrupt data)"
+                )
+        for name, value in (("data", data), ("config", config)):
+            if integrity.get(name) != _json_digest(value):
+                raise CorruptCheckpointError(f"{where}: the {name} item fails its checksum")
 
     def wait(self) -> None:
         """Block until the background save (if any) is committed."""
