@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from compose_jax.models import _matmul
@@ -63,15 +64,25 @@ class NocsHead(nnx.Module):
         self.mlp = MLP(config.feature_dim, (h, h, out), final_init_scale=scale, rngs=rngs)
 
     def __call__(self, features: jax.Array, category: jax.Array) -> jax.Array:
-        """features (B, M, D), category (B,) int32 -> NOCS (B, M, 3) float32."""
+        """features (B, M, D), category (B,) int32 -> NOCS (B, M, 3) float32.
+
+        An id outside ``[0, num_categories)`` (only possible with traced ids; ``ComPose``
+        rejects concrete ones) gives NaN in every NOCS coordinate of that example, never another
+        category's slice (``take_along_axis`` alone would wrap -1 to the last category).
+        """
         b, m, _ = features.shape
-        y = self.mlp(features).reshape(b, m, self.num_categories, 3, self.bins)
-        y = jnp.take_along_axis(y, category[:, None, None, None, None], axis=2)[:, :, 0]
+        k = self.num_categories
+        valid = (category >= 0) & (category < k)
+        idx = jnp.where(valid, category, 0)
+        y = self.mlp(features).reshape(b, m, k, 3, self.bins)
+        y = jnp.take_along_axis(y, idx[:, None, None, None, None], axis=2)[:, :, 0]
         if self.bins == 1:
-            return y[..., 0]
-        # AG-Pose soft-argmax: bin centres uniform in [-0.5 + 1/(2n), 0.5 - 1/(2n)] (§5)
-        centres = (jnp.arange(self.bins, dtype=y.dtype) + 0.5) / self.bins - 0.5
-        return jnp.sum(jax.nn.softmax(y, axis=-1) * centres, axis=-1)
+            y = y[..., 0]
+        else:
+            # AG-Pose soft-argmax: bin centres uniform in [-0.5 + 1/(2n), 0.5 - 1/(2n)] (§5)
+            centres = (jnp.arange(self.bins, dtype=y.dtype) + 0.5) / self.bins - 0.5
+            y = jnp.sum(jax.nn.softmax(y, axis=-1) * centres, axis=-1)
+        return jnp.where(valid[:, None, None], y, jnp.asarray(jnp.nan, y.dtype))
 
 
 class ComPose(nnx.Module):
@@ -122,7 +133,12 @@ class ComPose(nnx.Module):
 
         Args:
           points: (B, N, 3) float32 partial cloud, camera frame, metres.
-          category: (B,) int32 category ids in [0, num_categories).
+          category: (B,) integer category ids in [0, num_categories). A float or bool dtype is
+            a ValueError (also under jit); concrete ids (numpy or a committed jax array, i.e.
+            called outside jit) outside the range are a ValueError naming the id and the range.
+            Under jit the ids are traced and cannot be checked: an out-of-range id makes that
+            example's ``o_kpt`` NaN, hence its rotation, translation, scale and size NaN (the
+            other examples are unaffected), never a silently wrong category.
           rgb: (B, S, S, 3) float32 crop (RGB-D only).
           choose: (B, N) int32 flat pixel index of each point in the crop (RGB-D only).
           image_features: (B, N, C_img) float32 per-point image features from any encoder; used
@@ -196,6 +212,28 @@ def _size(size_from, sim, p_com, o_kpt):
     return jnp.max(canon, axis=1) - jnp.min(canon, axis=1)
 
 
+def check_category_ids(category, num_categories: int, *, name: str = "category") -> None:
+    """Raises ValueError unless ``category`` holds integer ids in ``[0, num_categories)``.
+
+    The dtype is checked always (it is static); the values only when they are concrete (not a
+    jax tracer), i.e. outside jit. Under jit see ``ComPose.__call__`` for what a bad id gives.
+    """
+    dtype = jnp.result_type(category)
+    if not jnp.issubdtype(dtype, jnp.integer):
+        raise ValueError(
+            f"{name} must hold integer category ids in [0, {num_categories}), got dtype {dtype}"
+        )
+    if isinstance(category, jax.core.Tracer):
+        return
+    ids = np.asarray(category)
+    bad = ids[(ids < 0) | (ids >= num_categories)]
+    if bad.size:
+        raise ValueError(
+            f"{name} id {int(bad.flat[0])} is out of range: valid ids are 0..{num_categories - 1} "
+            f"(got {np.unique(bad).tolist()})"
+        )
+
+
 def _check_inputs(cfg, points, category, rgb, choose, image_features):
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must be (B, N, 3), got {points.shape}")
@@ -203,6 +241,7 @@ def _check_inputs(cfg, points, category, rgb, choose, image_features):
         raise ValueError(f"points has N={points.shape[1]}, config.num_points={cfg.num_points}")
     if category.shape != points.shape[:1]:
         raise ValueError(f"category must be (B,) = {points.shape[:1]}, got {category.shape}")
+    check_category_ids(category, cfg.num_categories)
     if not cfg.use_rgb:
         if rgb is not None or image_features is not None:
             raise ValueError("rgb/image_features given to a depth-only model (use_rgb=False)")

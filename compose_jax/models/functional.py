@@ -55,6 +55,12 @@ def forward(
 
     Returns:
       (ComPoseOutput, new rest). In eval mode the returned rest equals the input.
+
+    Raises:
+      ValueError: bad shapes, a non-integer ``category`` dtype, or (when called outside jit, with
+        concrete arrays) a category id outside ``[0, num_categories)``, naming the id and the
+        range. Inside jit an out-of-range id gives NaN outputs for its example (see
+        ``ComPose.__call__``).
     """
     model = nnx.merge(graphdef, params, rest, copy=True)
     if train:
