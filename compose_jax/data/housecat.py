@@ -23,6 +23,7 @@ from compose_jax.data import nocs_io
 from compose_jax.data._constants import HOUSECAT_CATEGORIES, HOUSECAT_IMAGE_SIZE
 from compose_jax.data.augment import augment_sample
 from compose_jax.data.depth_fill import fill_depth_holes
+from compose_jax.data.label_check import check_class_ids, check_finite, read_number_rows
 from compose_jax.data.safe_pickle import require_keys, safe_load
 from compose_jax.data.sample import extract_instance, make_sample
 from compose_jax.data.shapes import farthest_point_sampling
@@ -35,9 +36,7 @@ _PATTERNS = {"train": "scene*", "val": "val_scene*", "test": "test_scene*"}
 
 def read_intrinsics(path):
     """(fx, fy, cx, cy) float64 from a 3x3 ``intrinsics.txt``."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: intrinsics file not found")
-    k = np.loadtxt(path, dtype=np.float64)
+    k = read_number_rows(path, "intrinsics")
     if k.shape != (3, 3):
         raise ValueError(f"{path}: expected a 3x3 intrinsics matrix, got shape {k.shape}")
     return np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
@@ -112,6 +111,8 @@ class HouseCat6DDataset:
                 raise ValueError(
                     f"{label_path}: {key}: expected shape {shape}, got {np.shape(labels[key])}"
                 )
+            check_finite(labels[key], label_path, key, positive=key == "gt_scales")
+        labels["class_ids"] = check_class_ids(labels["class_ids"], HOUSECAT_CATEGORIES, label_path)
         meta = nocs_io.read_meta(os.path.join(scene, "meta.txt"))
         depth = nocs_io.read_depth(os.path.join(scene, "depth", f"{name}.png"), self.image_size)
         if self.fill_holes:
@@ -150,9 +151,7 @@ class HouseCat6DDataset:
         augment = (self.split == "train") if self.augment is None else self.augment
         labels, samples, skipped = fr["labels"], [], 0
         for j, inst_id in enumerate(labels["instance_ids"]):
-            cls = int(labels["class_ids"][j]) - 1
-            if not 0 <= cls < len(HOUSECAT_CATEGORIES):
-                raise ValueError(f"{fr['label_path']}: class_ids: expected 1..10, got {cls + 1}")
+            cls = int(labels["class_ids"][j]) - 1  # checked in read_frame
             mask = fr["mask"] == int(inst_id)
             ext = extract_instance(
                 fr["depth"],

@@ -16,9 +16,10 @@ import os
 import numpy as np
 
 from compose_jax.data import nocs_io
-from compose_jax.data._constants import MUG_ID, NOCS_IMAGE_SIZE, resolve_intrinsics
+from compose_jax.data._constants import CATEGORIES, MUG_ID, NOCS_IMAGE_SIZE, resolve_intrinsics
 from compose_jax.data.augment import augment_sample
 from compose_jax.data.depth_fill import fill_depth_holes
+from compose_jax.data.label_check import check_class_ids, check_finite
 from compose_jax.data.model_check import check_model_points, mug_shift_x
 from compose_jax.data.safe_pickle import require_keys, safe_load
 from compose_jax.data.sample import backproject, extract_instance, make_sample
@@ -158,6 +159,7 @@ class NocsDataset:
             raise ValueError(
                 f"{base}_label.pkl: sizes: expected shape {(n, 3)}, got {np.shape(labels['sizes'])}"
             )
+        check_labels(labels, base + "_label.pkl")
         depth = nocs_io.read_depth(self._depth_path(prefix), self.image_size)
         if self.fill_holes:
             depth = fill_depth_holes(depth)
@@ -281,6 +283,9 @@ class NocsDataset:
                 "pred_masks": result["masks"],
             }
         require_keys(result, DETECTION_KEYS, path)
+        result["pred_class_ids"] = check_class_ids(
+            result["pred_class_ids"], CATEGORIES, path, "pred_class_ids"
+        )
         n = len(result["pred_class_ids"])
         want = tuple(self.image_size) + (n,)
         if np.shape(result["pred_masks"]) != want:
@@ -340,6 +345,24 @@ class NocsDataset:
                 )
             out.append(ext)
         return out, result
+
+
+def check_labels(labels, source):
+    """Check the values of a NOCS label dict (shapes are checked by the caller).
+
+    ``class_ids`` must be integers in 1..6; ``rotations``, ``translations``, ``sizes`` (and
+    ``scales`` / ``poses`` when present) finite, ``scales`` > 0 and every size non-zero.
+    ``class_ids`` is replaced by its int64 array. Raises ValueError naming ``source`` and the key.
+    """
+    labels["class_ids"] = check_class_ids(labels["class_ids"], CATEGORIES, source)
+    for key in ("rotations", "translations", "sizes", "poses"):
+        if key in labels:
+            check_finite(labels[key], source, key)
+    if "scales" in labels:
+        check_finite(labels["scales"], source, "scales", positive=True)
+    norms = np.linalg.norm(np.asarray(labels["sizes"], np.float64), axis=-1)
+    if (norms <= 0).any():
+        raise ValueError(f"{source}: sizes: instance {int(np.argmin(norms))} has a zero size")
 
 
 def observed_nocs(depth, mask, intrinsics, rotation, translation, scale):

@@ -9,6 +9,8 @@ import os
 import numpy as np
 from PIL import Image
 
+from compose_jax.data.label_check import read_text_lines
+
 BACKGROUND_ID = 255
 _INVALID_CAMERA_DEPTH = 32001  # hughw19/NOCS_CVPR2019: utils.py load_depth
 
@@ -81,16 +83,16 @@ def read_meta(path):
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: meta file not found")
     meta = {}
-    with open(path) as f:
-        for n, line in enumerate(f, 1):
-            tok = line.split()
-            if not tok:
-                continue
-            if len(tok) not in (3, 4):
-                raise ValueError(
-                    f"{path}:{n}: expected 'inst_id cls_id [synset] model', got {line!r}"
-                )
+    for n, line in enumerate(read_text_lines(path), 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if len(tok) not in (3, 4):
+            raise ValueError(f"{path}:{n}: expected 'inst_id cls_id [synset] model', got {line!r}")
+        try:
             meta[int(tok[0])] = (int(tok[1]), tok[-1])
+        except ValueError as e:
+            raise ValueError(f"{path}:{n}: expected integer ids, {e} (line {line!r:.80})") from None
     return meta
 
 

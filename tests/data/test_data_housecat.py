@@ -101,3 +101,71 @@ def test_missing_parts_are_reported(housecat_root, tmp_path):
         reader.load_item(0)
     with pytest.raises(ValueError, match="split"):
         HouseCat6DDataset(root, split="dev")
+
+
+def _broken_copy(housecat_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "hc"
+    shutil.copytree(housecat_root[0], root)
+    return root, root / "test_scene1"
+
+
+def _reader(root, **kw):
+    args = dict(split="test", image_size=(120, 160), num_points=64, num_model_points=128)
+    return HouseCat6DDataset(str(root), crop_size=32, **(args | kw))
+
+
+def _edit(path, **changes):
+    labels = pickle.loads(path.read_bytes())
+    for key, fn in changes.items():
+        labels[key] = fn(labels[key])
+    path.write_bytes(pickle.dumps(labels))
+
+
+def test_invalid_class_ids_name_id_file_and_range(housecat_root, tmp_path):
+    root, scene = _broken_copy(housecat_root, tmp_path)
+    _edit(scene / "labels" / "000000_label.pkl", class_ids=lambda x: np.r_[0, 11, x[2:]][: len(x)])
+    _edit(scene / "labels" / "000001_label.pkl", class_ids=lambda x: np.full(len(x), 1.5))
+    with pytest.raises(ValueError, match=r"000000_label.pkl: class_ids: .*\[0(, 11)?\].*1\.\.10"):
+        _reader(root, on_error="raise").load_item(0)
+    with pytest.raises(ValueError, match=r"000001_label.pkl: class_ids: class id 1\.5"):
+        _reader(root, on_error="raise").load_item(1)
+    skipping = _reader(root, on_error="skip")
+    assert skipping.load_item(0) == ([], 1) and skipping.load_item(1) == ([], 1)
+    assert skipping.load_item(2)[0]
+
+
+@pytest.mark.parametrize("key", ["translations", "rotations", "gt_scales"])
+def test_non_finite_pose_is_skipped_or_a_clear_error(housecat_root, tmp_path, key):
+    root, scene = _broken_copy(housecat_root, tmp_path)
+
+    def poison(x):
+        x = np.array(x, np.float64)
+        x.reshape(-1)[0] = np.nan
+        return x
+
+    _edit(scene / "labels" / "000000_label.pkl", **{key: poison})
+    with pytest.raises(ValueError, match=rf"000000_label.pkl: {key}: non-finite"):
+        _reader(root, on_error="raise").load_item(0)
+    assert _reader(root, on_error="skip").load_item(0) == ([], 1)
+
+
+def test_text_parse_errors_name_file_and_line(housecat_root, tmp_path):
+    root, scene = _broken_copy(housecat_root, tmp_path)
+    k = (scene / "intrinsics.txt").read_text().splitlines()
+    (scene / "intrinsics.txt").write_text("\n".join([k[0], k[1].replace(k[1].split()[0], "x")]))
+    with pytest.raises(ValueError, match=r"intrinsics.txt:2: .*'x'"):
+        _reader(root, on_error="raise").load_item(0)
+    (scene / "intrinsics.txt").write_text("\n".join(k[:2]))
+    with pytest.raises(ValueError, match=r"intrinsics.txt: expected a 3x3"):
+        _reader(root, on_error="raise").load_item(0)
+    (scene / "intrinsics.txt").write_text("\n".join(k))
+    meta = (scene / "meta.txt").read_text().splitlines()
+    (scene / "meta.txt").write_text("\n".join([meta[0], "7 x model"]))
+    with pytest.raises(ValueError, match=r"meta.txt:2: .*'x'"):
+        _reader(root, on_error="raise").load_item(0)
+    (scene / "meta.txt").write_bytes(b"\xff\xfe\x00binary")
+    with pytest.raises(ValueError, match=r"meta.txt: not a UTF-8 text file"):
+        _reader(root, on_error="raise").load_item(0)
+    assert _reader(root, on_error="skip").load_item(0) == ([], 1)

@@ -242,3 +242,67 @@ def test_test_style_labels_without_scales(tmp_path, camera_root):
     with pytest.raises(KeyError, match="expected 'sizes' with 'scales'"):
         for n in range(6):
             _reader(root).load_item(n)
+
+
+def _edit_label(root, frame, **changes):
+    path = root / "camera" / "val" / "00000" / f"{frame:04d}_label.pkl"
+    labels = pickle.loads(path.read_bytes())
+    for key, fn in changes.items():
+        labels[key] = fn(labels[key])
+    path.write_bytes(pickle.dumps(labels))
+    return path
+
+
+def _with(values):
+    def edit(x):
+        x = np.array(x, copy=True)
+        x.reshape(-1)[: len(values)] = values
+        return x
+
+    return edit
+
+
+def test_label_class_ids_out_of_range_name_id_file_and_range(tmp_path, camera_root):
+    root = tmp_path / "badids"
+    shutil.copytree(camera_root, root)
+    n = len(pickle.loads((root / "camera/val/00000/0000_label.pkl").read_bytes())["class_ids"])
+    assert n >= 1
+    _edit_label(root, 0, class_ids=lambda x: np.array([0, 7, -3][:n] + [1] * (n - 3)))
+    _edit_label(root, 1, class_ids=lambda x: np.full(len(x), 2.5))
+    with pytest.raises(ValueError, match=r"0000_label.pkl: class_ids: .*0.*valid .*1\.\.6"):
+        _reader(root).load_item(0)
+    with pytest.raises(ValueError, match=r"0001_label.pkl: class_ids: .*2\.5"):
+        _reader(root).load_item(1)
+    skipping = _reader(root, on_error="skip")
+    assert skipping.load_item(0) == ([], 1) and skipping.load_item(1) == ([], 1)
+    assert skipping.load_item(2)[0]
+
+
+def test_detection_class_ids_out_of_range(tmp_path, camera_root):
+    root = tmp_path / "baddets"
+    shutil.copytree(camera_root, root)
+    path = next((root / "segmentation_results" / "CAMERA25").glob("*.pkl"))
+    result = pickle.loads(path.read_bytes())
+    result["pred_class_ids"] = np.full(len(result["pred_class_ids"]), 9)
+    path.write_bytes(pickle.dumps(result))
+    reader = _reader(root, masks="mrcnn")
+    index = next(
+        i
+        for i, p in enumerate(reader.frames)
+        if path.name.endswith("_".join(p.split("/")[-2:]) + ".pkl")
+    )
+    with pytest.raises(ValueError, match=rf"{path.name}: pred_class_ids: .*9.*1\.\.6"):
+        reader.detection_samples(index)
+
+
+@pytest.mark.parametrize("key", ["translations", "rotations", "scales", "sizes"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_label_pose_is_skipped_or_a_clear_error(tmp_path, camera_root, key, bad):
+    root = tmp_path / "nanpose"
+    shutil.copytree(camera_root, root)
+    _edit_label(root, 0, **{key: _with([bad])})
+    with pytest.raises(ValueError, match=rf"0000_label.pkl: {key}: .*non-finite"):
+        _reader(root, on_error="raise").load_item(0)
+    skipping = _reader(root, on_error="skip")
+    assert skipping.load_item(0) == ([], 1)
+    assert skipping.load_item(1)[0]
