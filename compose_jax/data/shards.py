@@ -14,9 +14,29 @@ import os
 
 import numpy as np
 
+from compose_jax.data._constants import BATCH_KEYS
 from compose_jax.data.augment import augment_sample
 
 _FORMAT = "compose_jax.shards.v1"
+# per-sample shapes of the stored arrays (after the leading sample axis); letters are sizes that
+# must agree within a shard (N points, P model points, S crop size), bound from index.json's
+# dataset settings when it has them, else by the first array that has the letter
+_SAMPLE_SHAPES = {
+    "points": ("N", 3),
+    "model_points": ("P", 3),
+    "rgb": ("S", "S", 3),
+    "choose": ("N",),
+    "model_obs": ("P", 3),
+    "category": (),
+    "rotation": (3, 3),
+    "translation": (3,),
+    "size": (3,),
+    "scale": (),
+    "handle_visible": (),
+    "bbox": (4,),
+    "frame_index": (),
+}
+_SETTINGS = {"N": "num_points", "P": "num_model_points", "S": "crop_size"}
 
 
 def _generate(dataset, start, stop, path):
@@ -94,6 +114,13 @@ def write_shards(
     return index
 
 
+def _load(path):
+    try:
+        return np.load(path, mmap_mode="r")
+    except (ValueError, OSError, EOFError) as e:
+        raise ValueError(f"{path}: unreadable array ({type(e).__name__}: {e})") from None
+
+
 class ShardDataset:
     """Samples stored by ``write_shards``; one item = one sample."""
 
@@ -102,13 +129,22 @@ class ShardDataset:
         index_path = os.path.join(self.path, "index.json")
         if not os.path.isfile(index_path):
             raise FileNotFoundError(f"{index_path}: shard index not found (run bin/make_dataset)")
-        with open(index_path) as f:
-            self.index = json.load(f)
-        if self.index.get("format") != _FORMAT:
+        try:
+            with open(index_path, encoding="utf-8") as f:
+                self.index = json.load(f)
+        except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+            raise ValueError(f"{index_path}: not a valid shard index ({e})") from None
+        if not isinstance(self.index, dict) or self.index.get("format") != _FORMAT:
+            got = self.index.get("format") if isinstance(self.index, dict) else self.index
+            raise ValueError(f"{index_path}: expected format {_FORMAT!r}, got {got!r:.80}")
+        sizes = self.index.get("shard_sizes")
+        if not isinstance(sizes, list) or any(type(n) is not int or n < 0 for n in sizes):
             raise ValueError(
-                f"{index_path}: expected format {_FORMAT!r}, got {self.index.get('format')!r}"
+                f"{index_path}: shard_sizes: expected a list of sample counts, got {sizes!r:.80}"
             )
-        self.offsets = np.cumsum([0] + self.index["shard_sizes"])
+        if type(self.index.get("skipped", 0)) is not int:
+            raise ValueError(f"{index_path}: skipped: expected an int")
+        self.offsets = np.cumsum([0] + sizes)
         self._maps = {}
 
     def __getstate__(self):
@@ -126,11 +162,47 @@ class ShardDataset:
     def _arrays(self, shard):
         if shard not in self._maps:
             folder = os.path.join(self.path, f"shard_{shard:05d}")
+            if not os.path.isdir(folder):
+                raise FileNotFoundError(f"{folder}: shard folder not found (see index.json)")
             names = [n[:-4] for n in sorted(os.listdir(folder)) if n.endswith(".npy")]
-            self._maps[shard] = {
-                n: np.load(os.path.join(folder, n + ".npy"), mmap_mode="r") for n in names
-            }
+            n = int(self.index["shard_sizes"][shard])
+            for key in (*BATCH_KEYS, "frame_index"):
+                if n and key not in names:
+                    raise FileNotFoundError(
+                        f"{os.path.join(folder, key)}.npy: shard array not found"
+                    )
+            arrays = {n: _load(os.path.join(folder, n + ".npy")) for n in names}
+            self._check(arrays, folder, n)
+            self._maps[shard] = arrays
         return self._maps[shard]
+
+    def _check(self, arrays, folder, n):
+        """Raise ValueError naming the file when an array's shape breaks ``_SAMPLE_SHAPES``."""
+        settings = self.index.get("dataset") or {}
+        sizes = {k: settings[v] for k, v in _SETTINGS.items() if type(settings.get(v)) is int}
+        bound_by = dict.fromkeys(sizes, "index.json")
+        order = [k for k in _SAMPLE_SHAPES if k in arrays] + sorted(
+            set(arrays) - set(_SAMPLE_SHAPES)
+        )
+        for key in order:
+            arr, path = arrays[key], os.path.join(folder, key + ".npy")
+            if arr.dtype.kind not in "biuf":
+                raise ValueError(f"{path}: expected a numeric array, got dtype {arr.dtype}")
+            spec = _SAMPLE_SHAPES.get(key)
+            want = (n,) + (tuple(spec) if spec is not None else tuple(arr.shape[1:]))
+            for dim, letter in zip(arr.shape[1:], spec or ()):
+                if isinstance(letter, str) and letter not in sizes:
+                    sizes[letter], bound_by[letter] = int(dim), key + ".npy"
+            pretty = "(" + ", ".join(str(d) for d in want) + ("," if len(want) == 1 else "") + ")"
+            letters = [d for d in dict.fromkeys(want) if isinstance(d, str)]
+            resolved = tuple(sizes.get(d, d) if isinstance(d, str) else d for d in want)
+            if tuple(arr.shape) != resolved:
+                known = ", ".join(f"{d} = {sizes[d]} as in {bound_by[d]}" for d in letters)
+                raise ValueError(
+                    f"{path}: expected shape {pretty} ({n} samples"
+                    + (f"; {known}" if known else "")
+                    + f"), got {tuple(arr.shape)}"
+                )
 
     def load_item(self, index, epoch=0):
         """([sample], 0) for stored sample ``index`` (augmented when ``augment``)."""

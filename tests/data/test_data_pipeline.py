@@ -118,3 +118,54 @@ def test_mixture_ratio_and_determinism(tmp_path, small):
         MixtureDataset([a, b], [1])
     with pytest.raises(ValueError, match="finite"):
         MixtureDataset([ProceduralDataset(**small)], [1])
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory, small):
+    path = tmp_path_factory.mktemp("shards")
+    write_shards(ProceduralDataset(split="val", **small), str(path), 3, num_workers=0)
+    return path
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst, dst / "shard_00000"
+
+
+@pytest.mark.parametrize(
+    "key, make, want",
+    [
+        ("points", lambda a: a[:, 0, :2].copy(), r"points.npy: expected shape \(\d+, N, 3\)"),
+        ("points", lambda a: a[:-1], r"points.npy: expected shape \(\d+, N, 3\)"),
+        ("choose", None, None),  # absent RGB keys are fine
+        ("model_obs", lambda a: a[:, :5], r"model_obs.npy: .*P = \d+ .*got \(\d+, 5, 3\)"),
+        ("frame_index", lambda a: a[:, None], r"frame_index.npy: expected shape \(\d+,\)"),
+        ("rotation", lambda a: a.reshape(len(a), 9), r"rotation.npy: expected shape \(\d+, 3, 3\)"),
+    ],
+)
+def test_shard_with_a_malformed_array_is_a_clear_error(shard_dir, tmp_path, key, make, want):
+    root, shard = _copy(shard_dir, tmp_path / "s")
+    if make is None:
+        assert ShardDataset(root).load_item(0)[0][0]["points"].ndim == 2
+        return
+    np.save(shard / f"{key}.npy", make(np.load(shard / f"{key}.npy")))
+    with pytest.raises(ValueError, match=want):
+        ShardDataset(root).load_item(0)
+
+
+def test_shard_index_and_files_errors_name_the_file(shard_dir, tmp_path):
+    root, shard = _copy(shard_dir, tmp_path / "s")
+    (shard / "points.npy").write_bytes((shard / "points.npy").read_bytes()[:200])
+    with pytest.raises(ValueError, match=r"points.npy: unreadable array"):
+        ShardDataset(root).load_item(0)
+    (shard / "points.npy").unlink()
+    with pytest.raises(FileNotFoundError, match=r"shard_00000.*points.npy"):
+        ShardDataset(root).load_item(0)
+    (root / "index.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"index.json: not a valid shard index"):
+        ShardDataset(root)
+    (root / "index.json").write_text(json.dumps({"format": "compose_jax.shards.v1"}))
+    with pytest.raises(ValueError, match=r"index.json: .*shard_sizes"):
+        ShardDataset(root)
