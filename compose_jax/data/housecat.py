@@ -111,7 +111,12 @@ class HouseCat6DDataset:
                 raise ValueError(
                     f"{label_path}: {key}: expected shape {shape}, got {np.shape(labels[key])}"
                 )
-            check_finite(labels[key], label_path, key, positive=key == "gt_scales")
+            check_finite(labels[key], label_path, key)
+        norms = np.linalg.norm(np.asarray(labels["gt_scales"], np.float64), axis=-1)
+        if (norms <= 0).any():
+            raise ValueError(
+                f"{label_path}: gt_scales: instance {int(np.argmin(norms))} has size 0"
+            )
         labels["class_ids"] = check_class_ids(labels["class_ids"], HOUSECAT_CATEGORIES, label_path)
         meta = nocs_io.read_meta(os.path.join(scene, "meta.txt"))
         depth = nocs_io.read_depth(os.path.join(scene, "depth", f"{name}.png"), self.image_size)
