@@ -19,6 +19,8 @@ def _is_writer() -> bool:
 
 def _plain(value: Any) -> Any:
     """JSON-safe scalar: numpy/jax scalars to float/int, non-finite floats to None."""
+    if value is None:
+        return None
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     if isinstance(value, (int, np.integer)):
@@ -40,19 +42,30 @@ def write_config_json(config_dict: dict, workdir: str) -> str:
 class MetricsWriter:
     """Append-only `metrics.jsonl`: one JSON object per line, `{"split", "step", ...scalars}`.
 
-    Rows for steps at or after `resume_step` left by an interrupted run are dropped on opening,
-    so a resumed run does not leave duplicated steps in the file.
+    On opening, rows after `resume_step` (the step the run restarts from), left by an
+    interrupted run, are dropped; the rows up to and including it stay, since the resumed run
+    never writes them again. `has(split, step)` says whether a row is already there (host 0;
+    the other hosts see no rows).
     """
 
     def __init__(self, workdir: str, *, resume_step: int = 0):
         self.path = os.path.join(workdir, "metrics.jsonl")
+        self._seen: set[tuple[str, int]] = set()
         if not _is_writer():
             return
         os.makedirs(workdir, exist_ok=True)
         if os.path.exists(self.path):
-            kept = [r for r in read_metrics(self.path) if r.get("step", 0) <= resume_step]
-            with open(self.path, "w") as f:
-                f.writelines(json.dumps(r) + "\n" for r in kept)
+            rows = read_metrics(self.path)
+            kept = [r for r in rows if r.get("step", 0) <= resume_step]
+            if len(kept) != len(rows) or _has_torn_line(self.path):
+                tmp = self.path + ".tmp"
+                with open(tmp, "w") as f:
+                    f.writelines(json.dumps(r) + "\n" for r in kept)
+                os.replace(tmp, self.path)  # a kill here leaves the old or the new file
+            self._seen = {(r.get("split"), r.get("step", 0)) for r in kept}
+
+    def has(self, split: str, step: int) -> bool:
+        return (split, int(step)) in self._seen
 
     def write(self, split: str, step: int, scalars: dict) -> None:
         if not _is_writer():
@@ -60,6 +73,17 @@ class MetricsWriter:
         row = {"split": split, "step": int(step), **{k: _plain(v) for k, v in scalars.items()}}
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
+        self._seen.add((split, int(step)))
+
+
+def _has_torn_line(path: str) -> bool:
+    """Whether the file does not end in a newline (a row torn by a kill)."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() == 0:
+            return False
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) != b"\n"
 
 
 def read_metrics(path: str) -> list[dict]:

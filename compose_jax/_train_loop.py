@@ -33,7 +33,7 @@ _SHOWN = ("loss", "rot_err_deg", "trans_err_cm", "acc_5deg_2cm", "acc_10deg_5cm"
 
 
 class NonFiniteLossError(RuntimeError):
-    """Too many consecutive training steps had a non-finite loss or gradient."""
+    """Too many consecutive training steps had a non-finite loss, gradient or updated state."""
 
 
 class _StopFlag:
@@ -109,35 +109,64 @@ def _progress(total: int, initial: int, enabled: bool):
     return tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)
 
 
+def _host0_flag(value: bool) -> bool:
+    """Host 0's `value` on every process (decisions that launch collectives must agree)."""
+    if jax.process_count() == 1:
+        return bool(value)
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.broadcast_one_to_all(np.int32(value)))
+
+
 class _Loop:
     """State of one `run_training` call: the counters, the metric window, the writers."""
 
-    def __init__(self, state, train_iter, checkpointer, workdir, num_steps, progress):
-        start = checkpointer.latest_step()
-        if start is not None:
-            tree, data_state, _ = checkpointer.restore(state_to_tree(state), start)
+    def __init__(self, state, train_iter, checkpointer, workdir, num_steps, progress, restore_step):
+        target = state_to_tree(state)
+        if restore_step is not None:  # an explicit step: no fallback, newer steps moved aside
+            tree, data_state, _ = checkpointer.restore(target, restore_step)
+            newer = [s for s in checkpointer.all_steps() if s > restore_step]
+            if newer:
+                log.warning(
+                    "restarting from step %d as asked: moving the newer checkpoints %s aside",
+                    restore_step,
+                    newer,
+                )
+                checkpointer.set_aside(newer, "superseded")
+        elif checkpointer.all_steps():  # the newest step that reads and verifies
+            tree, data_state, _ = checkpointer.restore(target, set_aside_bad=True)
+        else:
+            tree = None
+        if tree is not None:
             state = state_from_tree(tree)
             train_iter.set_state(data_state)
-            log.info("resumed from step %d in %s", start, checkpointer.directory)
+            log.info(
+                "resumed from step %d in %s", checkpointer.restored_step, checkpointer.directory
+            )
         self.state, self.train_iter, self.checkpointer = state, train_iter, checkpointer
-        self.step = int(jax.device_get(state.step))
+        self.step = self.start = int(jax.device_get(state.step))
         self.writer = MetricsWriter(workdir, resume_step=self.step)
+        # a validation row at the restart step is already in metrics.jsonl: not written again
+        self.val_at_start = _host0_flag(self.writer.has("val", self.step))
         self.png = os.path.join(workdir, "training_curves.png")
         self.bar = _progress(num_steps, self.step, progress)
         self.window: list[dict] = []
         self.t_window, self.first = time.perf_counter(), True
 
     def record(self, metrics: dict, dt: float, max_streak: int) -> None:
-        if self.first:  # trace + compile + first step: kept out of the throughput window
+        if self.first:  # trace + compile + first step: its time stays out of the throughput
             self.writer.write("train", self.step, {"first_step_s": dt})
             self.first, self.t_window = False, time.perf_counter()
+            self.window.append(dict(metrics))  # ... but its losses count in the window mean
         else:
             self.window.append(metrics | {"step_time_s": dt})
         if metrics["nonfinite_streak"] >= max_streak:
+            self.checkpointer.wait()  # the newest save is on disk before it is named
             raise NonFiniteLossError(
                 f"{int(metrics['nonfinite_streak'])} consecutive steps (up to step {self.step}) "
-                "had a non-finite loss or gradient; their updates were skipped and the run stops "
-                f"here. Newest good checkpoint: step {self.checkpointer.latest_step()} in "
+                "had a non-finite loss, gradient or updated state (or a parameter beyond "
+                "train.max_abs_param); their updates were skipped and the run stops here. "
+                f"Newest good checkpoint: step {self.checkpointer.latest_step()} in "
                 f"{self.checkpointer.directory}. Try a lower --config.optim.learning_rate or "
                 "--config.optim.grad_clip_norm=1.0."
             )
@@ -147,8 +176,11 @@ class _Loop:
         if not self.window:
             return
         elapsed = time.perf_counter() - self.t_window
-        row = {k: float(np.mean([m[k] for m in self.window])) for k in self.window[0]}
-        row["steps_per_s"] = len(self.window) / max(elapsed, 1e-9)
+        keys = dict.fromkeys(k for m in self.window for k in m)
+        row = {k: float(np.mean([m[k] for m in self.window if k in m])) for k in keys}
+        timed = sum("step_time_s" in m for m in self.window)
+        row["step_time_s"] = row.get("step_time_s")  # null: only the first (compile) step
+        row["steps_per_s"] = timed / max(elapsed, 1e-9) if timed else None
         row["nonfinite_total"] = int(jax.device_get(self.state.nonfinite_total))
         skipped = getattr(self.train_iter, "skipped_instances", None)
         if skipped is not None:  # instances with <= 16 valid pixels / broken frames, cumulative
@@ -172,6 +204,8 @@ class _Loop:
     def evaluate(self, eval_step, make_val_iter, place_batch, eval_batches) -> None:
         if eval_step is None or make_val_iter is None:
             return
+        if self.step == self.start and self.val_at_start:
+            return  # this row was written before the restart
         t0 = time.perf_counter()
         scalars = _validate(eval_step, self.state, make_val_iter, place_batch, eval_batches)
         if not scalars["examples"]:
@@ -208,6 +242,7 @@ def run_training(
     max_nonfinite_streak: int = 20,
     plot_every: int = 0,
     progress: bool = True,
+    restore_step: int | None = None,
 ) -> TrainState:
     """Train until `num_steps` (resuming from `checkpointer`'s latest step) or a stop signal.
 
@@ -218,6 +253,12 @@ def run_training(
     `eval_batches` batches, 0 = all); checkpoints follow `checkpointer.save_every`, plus one at the
     end or on SIGTERM/SIGINT. After `max_nonfinite_streak` skipped steps in a row it raises
     NonFiniteLossError without saving, so the newest checkpoint on disk is the last good one.
+
+    Resume: from `restore_step` if given (newer steps are moved aside as `<step>.superseded`),
+    else from the newest step that reads and verifies (unreadable newer ones are moved aside as
+    `<step>.corrupt`, with a warning). metrics.jsonl is cut back to the restored step, and a
+    validation row already written at that step is not written again, so rows are never
+    duplicated. A window cut short by a signal is logged before the final save.
 
     Returns:
       The final TrainState (at `num_steps`, or where a signal stopped it).
@@ -232,12 +273,14 @@ def run_training(
     ):
         if int(value) != value or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    loop = _Loop(state, train_iter, checkpointer, workdir, num_steps, progress)
+    if restore_step is not None and (int(restore_step) != restore_step or restore_step < 0):
+        raise ValueError(f"restore_step must be None or an integer >= 0, got {restore_step!r}")
+    loop = _Loop(state, train_iter, checkpointer, workdir, num_steps, progress, restore_step)
     evaluate = functools.partial(loop.evaluate, eval_step, make_val_iter, place_batch, eval_batches)
     try:
         with stop_on_signals() as stop:
-            if eval_every and loop.step == 0:
-                evaluate()  # the untrained baseline, so the curve shows what was learned
+            if eval_every and loop.step % eval_every == 0 and loop.step < num_steps:
+                evaluate()  # step 0: the untrained baseline; later: one a kill interrupted
             while loop.step < num_steps and not stop:
                 t0 = time.perf_counter()
                 loop.state, metrics = train_step(loop.state, place_batch(next(train_iter)))
@@ -253,6 +296,7 @@ def run_training(
                     loop.bar.update(1)
             if stop:
                 log.warning("stopped by signal at step %d", loop.step)
+                loop.flush(plot=False)  # the resumed run starts a new window after this step
             loop.save(config_dict, force=True)
             if loop.step >= num_steps and not stop:
                 evaluate()

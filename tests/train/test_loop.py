@@ -1,11 +1,16 @@
 """The training loop: exact resume after a signal, non-finite stop, logs, retention."""
 
 import json
+import logging
 import os
+import re
+import shutil
 import signal
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from _train_tiny import SyntheticIterator, TinyNet, make_mesh, placer, tiny_eval, tiny_loss
 from flax import nnx
@@ -23,16 +28,23 @@ from compose_jax.checkpoint import Checkpointer
 B, TOTAL = 8, 12
 
 
-class SignalAt(SyntheticIterator):
-    """Sends `signum` to this process while producing batch `at` (mid-step, as a user would)."""
+class Killed(Exception):
+    """Stands in for kill -9: the run dies without its end-of-run save."""
 
-    def __init__(self, *args, at=None, signum=signal.SIGTERM, **kw):
+
+class SignalAt(SyntheticIterator):
+    """Sends `signum` to this process while producing batch `at` (mid-step, as a user would);
+    raises Killed while producing batch `die_at`."""
+
+    def __init__(self, *args, at=None, signum=signal.SIGTERM, die_at=None, **kw):
         super().__init__(*args, **kw)
-        self.at, self.signum = at, signum
+        self.at, self.signum, self.die_at = at, signum, die_at
 
     def __next__(self):
         if self.index == self.at:
             os.kill(os.getpid(), self.signum)
+        if self.index == self.die_at:
+            raise Killed(self.index)
         return super().__next__()
 
 
@@ -47,19 +59,26 @@ def train(
     save_every=4,
     n_dev=1,
     eval_every=0,
+    schedule=None,
+    max_abs_param=None,
+    restore_step=None,
+    die_at=None,
 ):
     mesh = make_mesh(n_dev)
-    schedule = make_schedule(learning_rate=1e-2, total_steps=TOTAL, warmup_steps=2)
+    if schedule is None:
+        schedule = make_schedule(learning_rate=1e-2, total_steps=TOTAL, warmup_steps=2)
     tx = make_optimizer(schedule, grad_clip_norm=1.0)
     graphdef, state = create_train_state(TinyNet(rngs=nnx.Rngs(0)), tx)
     state = replicate(state, mesh)
-    it = SignalAt(B, at=stop_at, signum=signum, nan_at=nan_at)
+    it = SignalAt(B, at=stop_at, signum=signum, nan_at=nan_at, die_at=die_at)
     place = placer(mesh)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), save_every=save_every, keep=keep)
     try:
         return run_training(
             state=state,
-            train_step=make_train_step(graphdef, tx, tiny_loss, schedule, seed=0, mesh=mesh),
+            train_step=make_train_step(
+                graphdef, tx, tiny_loss, schedule, seed=0, mesh=mesh, max_abs_param=max_abs_param
+            ),
             train_iter=it,
             place_batch=place,
             workdir=workdir,
@@ -74,6 +93,7 @@ def train(
             max_nonfinite_streak=streak,
             plot_every=1,
             progress=False,
+            restore_step=restore_step,
         ), ckpt.all_steps()
     finally:
         ckpt.close()
@@ -81,12 +101,23 @@ def train(
 
 @pytest.fixture(scope="module")
 def straight_run(tmp_path_factory):
-    return train(str(tmp_path_factory.mktemp("straight")), eval_every=6)
+    workdir = str(tmp_path_factory.mktemp("straight"))
+    state, steps = train(workdir, eval_every=6)
+    return state, steps, workdir
+
+
+def rows(workdir):
+    return [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+
+
+def assert_same_state(a, b):
+    for x, y in zip(jax.tree.leaves(jax.device_get(a)), jax.tree.leaves(jax.device_get(b))):
+        np.testing.assert_array_equal(x, y)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_resume_after_signal_is_bitwise_exact(tmp_path, straight_run, signum):
-    (ref, _), wd = straight_run, str(tmp_path)
+    (ref, _, _), wd = straight_run, str(tmp_path)
     half, steps = train(wd, stop_at=TOTAL // 2 - 1, signum=signum)
     assert int(half.step) == TOTAL // 2, "the signal should stop the run after the current step"
     assert TOTAL // 2 in steps, "a checkpoint is written on the signal"
@@ -189,3 +220,118 @@ def test_validate_averages_per_category_rows_over_their_own_examples():
     assert out["rot_err_deg/mug"] == 20.0 and out["rot_err_deg/laptop"] == 20.0
     assert out["n/mug"] == 2.0 and out["n/laptop"] == 1.0
     assert np.isnan(out["rot_err_deg/bowl"])  # no example: written as null, not 0
+
+
+# --- non-finite and diverging updates never reach a checkpoint (issue 12, item 2) -------------
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+@pytest.mark.parametrize("lr", [1e39, 1e9], ids=["lr1e39_inf", "lr1e9_huge"])
+def test_overflowing_learning_rate_never_reaches_a_checkpoint(tmp_path, lr):
+    wd = str(tmp_path)
+    with pytest.raises(NonFiniteLossError, match=r"Newest good checkpoint: step (\d+)") as info:
+        train(
+            wd,
+            schedule=optax.constant_schedule(lr),
+            max_abs_param=1e6,
+            streak=5,
+            save_every=2,
+        )
+    named = int(re.search(r"Newest good checkpoint: step (\d+)", str(info.value)).group(1))
+    with Checkpointer(os.path.join(wd, "checkpoints"), save_every=2) as ckpt:
+        assert named == ckpt.latest_step() and ckpt.all_steps()
+        _, target = create_train_state(TinyNet(rngs=nnx.Rngs(1)), optimizer())
+        for step in ckpt.all_steps():
+            tree, _, _ = ckpt.restore(state_to_tree(target), step)
+            for leaf in jax.tree.leaves(tree):
+                leaf = np.asarray(leaf)
+                assert np.isfinite(leaf).all(), step
+                assert np.abs(leaf).max(initial=0) < 1e3, (step, np.abs(leaf).max())
+
+
+def test_checkpointer_never_saves_a_nonfinite_state(tmp_path):
+    with Checkpointer(str(tmp_path), save_every=1) as ckpt:
+        assert not ckpt.save(1, {"w": jnp.array([1.0, jnp.nan]), "n": jnp.int32(1)})
+        assert not ckpt.save(2, {"w": jnp.array([1.0, jnp.inf])})
+        assert ckpt.save(3, {"w": jnp.array([1.0, 2.0])})
+        ckpt.wait()
+        assert ckpt.all_steps() == [3]
+
+
+# --- corrupt newest checkpoint: fall back; pick a step explicitly (item 3) -------------------
+
+
+def test_resume_falls_back_past_a_corrupt_newest_checkpoint(tmp_path, straight_run, caplog):
+    ref, _, _ = straight_run
+    wd = str(tmp_path)
+    train(wd, stop_at=TOTAL - 3)  # stops (and saves) at step 10; periodic saves at 4 and 8
+    ckpts = os.path.join(wd, "checkpoints")
+    assert sorted(int(n) for n in os.listdir(ckpts) if n.isdigit()) == [4, 8, 10]
+    shutil.rmtree(os.path.join(ckpts, "10", "state"))
+    with caplog.at_level(logging.WARNING):
+        final, steps = train(wd)
+    assert "checkpoint step 10" in caplog.text and "restored step 8" in caplog.text
+    assert os.path.isdir(os.path.join(ckpts, "10.corrupt")), os.listdir(ckpts)
+    assert steps == [4, 8, 12]  # the step numbers after the bad one are saved again
+    assert_same_state(ref, final)  # resumed exactly from step 8
+    train_steps = [r["step"] for r in rows(wd) if r["split"] == "train" and "loss" in r]
+    assert train_steps == [3, 6, 9, 12], train_steps  # the log was cut back to step 8
+
+
+def test_restore_step_restarts_from_an_explicit_step(tmp_path, straight_run):
+    ref, _, _ = straight_run
+    wd = str(tmp_path)
+    train(wd, save_every=2, keep=10)
+    final, steps = train(wd, save_every=2, keep=10, restore_step=6)
+    ckpts = os.listdir(os.path.join(wd, "checkpoints"))
+    assert {"8.superseded", "10.superseded", "12.superseded"} <= set(ckpts), ckpts
+    assert steps == [2, 4, 6, 8, 10, 12]
+    assert_same_state(ref, final)
+    with pytest.raises(FileNotFoundError, match="step 5"):
+        train(wd, save_every=2, restore_step=5)
+
+
+# --- metrics.jsonl is idempotent across restarts (item 6) -------------------------------------
+
+
+def test_restart_before_the_first_checkpoint_writes_one_step0_val_row(tmp_path):
+    wd = str(tmp_path)
+    for _ in range(2):  # killed twice before the first checkpoint (step 4)
+        with pytest.raises(Killed):
+            train(wd, eval_every=6, die_at=2)
+    assert not [n for n in os.listdir(os.path.join(wd, "checkpoints")) if n.isdigit()]
+    train(wd, eval_every=6)
+    val = [r["step"] for r in rows(wd) if r["split"] == "val"]
+    assert val == [0, 6, 12], val
+    first = [r["step"] for r in rows(wd) if "first_step_s" in r]
+    assert first == [1], first
+
+
+def test_rerunning_a_finished_workdir_adds_no_row(tmp_path):
+    wd = str(tmp_path)
+    train(wd, eval_every=6)
+    before = open(os.path.join(wd, "metrics.jsonl")).read()
+    train(wd, eval_every=6)
+    assert open(os.path.join(wd, "metrics.jsonl")).read() == before
+
+
+def test_first_step_after_resume_is_in_the_window_mean(tmp_path, straight_run):
+    _, _, ref_wd = straight_run
+    wd = str(tmp_path)
+    train(wd, stop_at=TOTAL // 2 - 1, eval_every=6)  # stops at 6; resumes with step 7
+    train(wd, eval_every=6)
+    got = {r["step"]: r for r in rows(wd) if r["split"] == "train" and "loss" in r}
+    want = {r["step"]: r for r in rows(ref_wd) if r["split"] == "train" and "loss" in r}
+    assert sorted(got) == sorted(want) == [3, 6, 9, 12]
+    for step in got:  # the same steps in each window: the same means (resume is bitwise exact)
+        for key in ("loss", "mse", "abs", "grad_norm", "lr"):
+            assert got[step][key] == pytest.approx(want[step][key], rel=1e-6), (step, key)
+    assert [r["step"] for r in rows(wd) if r["split"] == "val"] == [0, 6, 12]
+
+
+def test_signal_stop_logs_the_unfinished_window(tmp_path):
+    wd = str(tmp_path)
+    train(wd, stop_at=3)  # stops at step 4: window [4] is logged before the final save
+    train(wd)
+    steps = [r["step"] for r in rows(wd) if r["split"] == "train" and "loss" in r]
+    assert steps == [3, 4, 6, 9, 12], steps
