@@ -92,6 +92,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.checkpoint_every = 5000
     c.train.keep_checkpoints = 3
     c.train.max_nonfinite_streak = 20
+    # a step leaving any parameter above this in absolute value is skipped as diverged (0: off)
+    c.train.max_abs_param = 1e6
+    c.train.restore_step = -1  # -1: resume from the newest good checkpoint; K: from step K
     c.train.progress = True
     return c
 

@@ -61,3 +61,44 @@ def test_overrides_and_unknown_keys():
         apply_variants(base_config(), "nope")
     with pytest.raises(ValueError, match="exclude"):
         apply_variants(base_config(), "depth,rgbd")
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("optim.learning_rate", float("nan"), "optim.learning_rate must be a finite number"),
+        ("optim.learning_rate", float("inf"), "optim.learning_rate must be a finite number"),
+        ("optim.learning_rate", 1e39, "optim.learning_rate must be a finite number"),
+        ("optim.learning_rate", 1e9, "optim.learning_rate .* <= 1"),
+        ("optim.learning_rate", 0.0, "optim.learning_rate .* > 0"),
+        ("optim.b1", 1.0, "optim.b1"),
+        ("optim.b2", -0.1, "optim.b2"),
+        ("optim.grad_clip_norm", float("nan"), "optim.grad_clip_norm"),
+        ("optim.weight_decay", -1.0, "optim.weight_decay"),
+        ("optim.end_lr_factor", 2.0, "optim.end_lr_factor"),
+        ("optim.warmup_steps", -1, "optim.warmup_steps"),
+        ("data.batch_size", 0, "data.batch_size must be an integer >= 1, got 0"),
+        ("train.num_steps", 0, "train.num_steps"),
+        ("train.checkpoint_every", 0, "train.checkpoint_every"),
+        ("train.max_abs_param", float("inf"), "train.max_abs_param"),
+        ("train.restore_step", -2, "train.restore_step"),
+    ],
+)
+def test_nonsensical_values_are_rejected_naming_the_key(key, value, message):
+    from compose_jax import train
+
+    c = base_config()
+    section, name = key.split(".")
+    c[section][name] = value
+    with pytest.raises(train.ConfigError, match=message):
+        train.validate_config(c)
+    if section == "optim" or key == "train.num_steps":  # also where the optimiser is built
+        with pytest.raises(train.ConfigError, match=key):
+            train.make_optimizer_from_config(c)
+
+
+def test_default_configs_validate():
+    from compose_jax import train
+
+    for name in FILES:
+        train.validate_config(parse([f"--config={CONFIGS / name}"]))

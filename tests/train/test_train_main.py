@@ -87,6 +87,28 @@ def test_run_writes_everything_and_loads(trained):
         train.load_model(workdir, step=5)
 
 
+def test_load_model_skips_a_corrupt_newest_checkpoint(trained, tmp_path, caplog):
+    import logging
+    import shutil
+
+    workdir, _ = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(workdir, copy)
+    chunk = max(
+        (p for p in (copy / "checkpoints" / "8" / "state").rglob("*") if p.is_file()),
+        key=lambda p: p.stat().st_size,
+    )
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit in the largest data file
+    chunk.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING):
+        model, _ = train.load_model(str(copy))
+    assert "checkpoint step 8" in caplog.text and "restored step 6" in caplog.text
+    with pytest.raises(train.CorruptCheckpointError, match="checkpoint step 8"):
+        train.load_model(str(copy), step=8)
+    assert sorted(os.listdir(copy / "checkpoints"))[:2] == ["6", "8"]  # readers move nothing
+
+
 def test_bin_train_sigterm_then_same_command_resumes_exactly(trained, tmp_path):
     workdir, reference = trained
     env = dict(
