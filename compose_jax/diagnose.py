@@ -57,7 +57,8 @@ def fixed_batch(
     split: str = "train",
     max_frames: int = 400,
 ) -> dict[str, np.ndarray]:
-    """A fixed batch of `per_category` un-augmented procedural instances of each category.
+    """A fixed batch of `per_category` un-augmented procedural instances of each category
+    (a category listed twice gets twice as many).
 
     Mugs are taken only with the handle visible (otherwise their rotation is ambiguous).
     Instances come from consecutive frames of the procedural `split` with `seed`, so the batch is
@@ -68,6 +69,8 @@ def fixed_batch(
         `max_frames` frames.
     """
     cats = [int(c) for c in categories]
+    want = {c: per_category * cats.count(c) for c in cats}  # a repeated category counts twice
+    cats = list(want)
     bad = [c for c in cats if not 0 <= c < len(CATEGORIES)]
     if bad or not cats:
         raise ValueError(f"categories must be ids in [0, {len(CATEGORIES)}), got {categories}")
@@ -79,18 +82,18 @@ def fixed_batch(
         samples, _ = ds.load_item(index)
         for s in samples:
             c = int(s["category"])
-            if c not in found or len(found[c]) >= per_category:
+            if c not in found or len(found[c]) >= want[c]:
                 continue
             if c == _MUG and not bool(s["handle_visible"]):
                 continue
             found[c].append(s)
-        if all(len(v) >= per_category for v in found.values()):
+        if all(len(v) >= want[c] for c, v in found.items()):
             break
-    short = {CATEGORIES[c]: len(v) for c, v in found.items() if len(v) < per_category}
+    short = {CATEGORIES[c]: len(v) for c, v in found.items() if len(v) < want[c]}
     if short:
         raise ValueError(
             f"only {short} usable instances in {max_frames} procedural {split} frames "
-            f"(per_category={per_category})"
+            f"(wanted { ({CATEGORIES[c]: n for c, n in want.items()}) })"
         )
     return collate([s for c in cats for s in found[c]])
 
@@ -147,6 +150,39 @@ def rotation_diagnostics(output, batch, *, symmetric=SYMMETRIC_CATEGORIES) -> di
     }
 
 
+def _batch_norm_gaps(running, updated, momentum):
+    """How far the running BatchNorm statistics (eval mode) are from this batch's statistics.
+
+    `updated` is `running` after one training-mode forward, m * running + (1 - m) * batch, so the
+    batch statistics are recovered exactly. Returns scalars: ``bn_mean_gap``, the largest (over
+    BatchNorm layers) channel-mean of |mean_batch - mean_running| / std_batch, and
+    ``bn_var_gap``, the largest channel-mean of |log(var_batch / var_running)|.
+    """
+    from flax import nnx
+
+    def stats(rest):
+        flat = nnx.to_flat_state(rest)
+        return {tuple(path): v.get_value() for path, v in flat}
+
+    old, new = stats(running), stats(updated)
+    mean_gaps, var_gaps = [], []
+    for path, r_mean in old.items():
+        if path[-1] != "mean" or path[:-1] + ("var",) not in old:
+            continue
+        r_var = old[path[:-1] + ("var",)]
+        b_mean = (new[path] - momentum * r_mean) / (1.0 - momentum)
+        b_var = (new[path[:-1] + ("var",)] - momentum * r_var) / (1.0 - momentum)
+        b_var = jnp.maximum(b_var, 0.0) + 1e-5
+        mean_gaps.append(jnp.mean(jnp.abs(b_mean - r_mean) / jnp.sqrt(b_var)))
+        var_gaps.append(jnp.mean(jnp.abs(jnp.log(b_var / (jnp.maximum(r_var, 0.0) + 1e-5)))))
+    if not mean_gaps:
+        return {}
+    return {
+        "bn_mean_gap": jnp.max(jnp.stack(mean_gaps)),
+        "bn_var_gap": jnp.max(jnp.stack(var_gaps)),
+    }
+
+
 @dataclasses.dataclass
 class OverfitResult:
     """Rows of per-example diagnostics (one dict per logged step) and the final state."""
@@ -187,13 +223,15 @@ def overfit(
     from compose_jax.train import make_optimizer_from_config
 
     _, schedule = make_optimizer_from_config(config)
+    momentum = float(config.model.bn_momentum)
     device_batch = shard_batch({k: jnp.asarray(v) for k, v in batch.items()}, trainer.mesh)
 
     @jax.jit
     def measure(state, b):
         out, _ = forward(trainer.graphdef, state.params, state.rest, b, train=False)
         diag = rotation_diagnostics(out, b, symmetric=symmetric)
-        out_train, _ = forward(trainer.graphdef, state.params, state.rest, b, train=True)
+        out_train, new_rest = forward(trainer.graphdef, state.params, state.rest, b, train=True)
+        diag.update(_batch_norm_gaps(state.rest, new_rest, momentum))
         diag["rot_err_deg_trainbn"] = _rotation_error_deg(
             out_train.rotation,
             b["rotation"],
@@ -209,7 +247,9 @@ def overfit(
         if step % log_every == 0 or step == num_steps:
             diag = jax.device_get(measure(state, device_batch))
             row = {"step": step, "lr": float(schedule(step)), "time_s": time.perf_counter() - t0}
-            row.update({k: [float(x) for x in np.asarray(v)] for k, v in diag.items()})
+            for k, v in diag.items():
+                v = np.asarray(v)
+                row[k] = float(v) if v.ndim == 0 else [float(x) for x in v]
             rows.append(row)
             if log_fn is not None:
                 log_fn(row, names)
@@ -240,11 +280,21 @@ def plot_rows(rows: list[dict], categories: list[str], path: str) -> str:
         ("o_spread_ratio", "spread O_kpt / spread O_gt"),
         ("kpt_inside", "keypoints inside GT box (+10%)"),
         ("fit_cond", "sigma_min / sigma_max of O_kpt"),
+        ("rot_err_deg_trainbn", "rotation error (deg), training-mode BN"),
     )
     steps = [r["step"] for r in rows]
     palette = plt.get_cmap("tab10")
     colour = {c: palette(i) for i, c in enumerate(dict.fromkeys(categories))}
-    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
+    fig, axes = plt.subplots(2, 4, figsize=(18, 7.5))
+    ax = axes[1, 3]
+    for key in ("bn_mean_gap", "bn_var_gap"):
+        if key in rows[0]:
+            ax.plot(steps, [r[key] for r in rows], label=key)
+    ax.set_title("running vs batch BN statistics (max over layers)", fontsize=10)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     for ax, (key, title) in zip(axes.ravel(), keys):
         seen = set()
         for i, cat in enumerate(categories):
@@ -253,7 +303,7 @@ def plot_rows(rows: list[dict], categories: list[str], path: str) -> str:
             ax.plot(steps, [r[key][i] for r in rows], color=colour[cat], label=label, lw=1.2)
             if key == "corr":
                 ax.plot(steps, [r["corr_floor"][i] for r in rows], color=colour[cat], ls="--")
-        if key == "rot_err_deg":
+        if key.startswith("rot_err_deg"):
             ax.axhline(5.0, color="k", lw=0.8, ls=":")
             ax.set_yscale("log")
         ax.set_title(title, fontsize=10)
