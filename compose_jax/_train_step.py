@@ -124,10 +124,12 @@ def make_train_step(
             grad_norm = optax.tree.norm(grads)
             updates, new_opt = tx.update(grads, state.opt_state, state.params)
             new_params = optax.apply_updates(state.params, updates)
-            ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-            ok = ok & all_finite(new_params, new_rest, new_opt)
+            # one max-|x| reduction per leaf: NaN or inf in a leaf makes its maximum non-finite
+            param_max = max_abs(new_params)
+            ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(param_max)
+            ok = ok & jnp.isfinite(max_abs((new_rest, new_opt)))
             if max_abs_param:
-                ok = ok & (max_abs(new_params) <= max_abs_param)
+                ok = ok & (param_max <= max_abs_param)
 
         def keep_if_bad(new, old):
             return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
