@@ -25,6 +25,7 @@ class Predictor:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         model.eval()
+        self.num_categories = int(model.config.num_categories)
         self.graphdef, self.state = nnx.split(model)
         self.use_rgb, self.batch_size = bool(use_rgb), int(batch_size)
         graphdef = self.graphdef
@@ -36,14 +37,31 @@ class Predictor:
         self.forward = jax.jit(forward)
 
     def arrays(self, inputs: Sequence[dict[str, Any]]) -> tuple:
-        """(points (B, N, 3) f32, category (B,) i32, rgb or None, choose or None) of `inputs`."""
+        """(points (B, N, 3) f32, category (B,) i32, rgb or None, choose or None) of `inputs`.
+
+        Raises:
+          ValueError: a category that is not an integer id in [0, num_categories) (the jitted
+            network cannot check its traced ids; see `ComPose.__call__`).
+        """
         points = np.stack([np.asarray(x["points"], np.float32) for x in inputs])
-        category = np.array([int(x["category"]) for x in inputs], np.int32)
+        category = np.array([self._category_id(x["category"]) for x in inputs], np.int32)
         if not self.use_rgb:
             return points, category, None, None
         rgb = np.stack([np.asarray(x["rgb"], np.float32) for x in inputs])
         choose = np.stack([np.asarray(x["choose"], np.int32) for x in inputs])
         return points, category, rgb, choose
+
+    def _category_id(self, value: Any) -> int:
+        v = np.asarray(value)
+        if v.shape != () or v.dtype.kind not in "iu":
+            raise ValueError(
+                f"category must be one integer id in [0, {self.num_categories}), got {value!r}"
+            )
+        if not 0 <= int(v) < self.num_categories:
+            raise ValueError(
+                f"category id {int(v)} is out of range: valid ids are 0..{self.num_categories - 1}"
+            )
+        return int(v)
 
     def __call__(self, inputs: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
         """Outputs for every input, as numpy arrays with a leading axis of len(inputs)."""

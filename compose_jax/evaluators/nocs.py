@@ -63,7 +63,13 @@ class NocsEvaluator:
         self._num_images = 0
 
     def add(self, result: Mapping[str, Any], where: str = "result") -> None:
-        """Adds one image's result dict (nocs_eval.md §1 format, 1-based class ids)."""
+        """Adds one image's result dict (nocs_eval.md §1 format, 1-based class ids).
+
+        Raises:
+          ValueError: naming `where`, for a malformed dict (see `normalize_result`: also class
+            ids that are not integers, e.g. 1.5, which is never truncated) or class ids outside
+            0..K for the preset's K classes.
+        """
         r = normalize_result(result, where)
         names = self.preset.class_names
         for side in ("gt", "pred"):

@@ -6,6 +6,7 @@ result["rotation"], result["translation"], result["size"]   # camera frame, metr
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Any
 
@@ -14,12 +15,16 @@ import numpy as np
 from compose_jax.data import CATEGORIES, HOUSECAT_CATEGORIES, MIN_VALID_PIXELS
 
 MIN_POINTS = MIN_VALID_PIXELS + 1  # the data pipeline skips instances with <= 16 valid pixels
+# Input points are camera-frame metres; anything farther is a unit mistake or garbage, and
+# values near float32's range overflow inside the network (1e30 gave NaN poses).
+MAX_ABS_COORD_M = 1000.0
 
 
 def load_point_cloud(path: str) -> np.ndarray:
     """(P, 3) float64 points from .npy ((P, >=3) array), or any file trimesh reads (its vertices).
 
-    Rows that are not finite or all zero (padding) are dropped.
+    Rows that are not finite or all zero (padding) are dropped; a finite coordinate beyond
+    ``MAX_ABS_COORD_M`` metres is a ValueError naming the file.
     """
     if not os.path.isfile(path):
         raise ValueError(f"point cloud file {path!r} does not exist")
@@ -37,11 +42,30 @@ def load_point_cloud(path: str) -> np.ndarray:
             pts = np.concatenate(parts) if parts else np.zeros((0, 3))
         else:
             pts = getattr(geom, "vertices", np.zeros((0, 3)))
-    pts = np.asarray(pts, np.float64)
+    try:
+        pts = np.asarray(pts, np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a numeric point array ({e})") from e
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"{path}: expected an (P, 3) point array, got shape {pts.shape}")
     pts = pts[:, :3]
-    return pts[np.all(np.isfinite(pts), axis=1) & np.any(pts != 0, axis=1)]
+    pts = pts[np.all(np.isfinite(pts), axis=1) & np.any(pts != 0, axis=1)]
+    check_coordinates(pts, path)
+    return pts
+
+
+def check_coordinates(points: np.ndarray, where: str) -> None:
+    """ValueError naming `where` unless every coordinate is finite and within
+    ``MAX_ABS_COORD_M`` metres of the camera."""
+    pts = np.asarray(points, np.float64)
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{where}: the points hold non-finite coordinates")
+    big = float(np.max(np.abs(pts))) if pts.size else 0.0
+    if big > MAX_ABS_COORD_M:
+        raise ValueError(
+            f"{where}: coordinates must be camera-frame metres within +-{MAX_ABS_COORD_M:g} m, "
+            f"got |x| up to {big:.3g} (millimetres? divide by 1000)"
+        )
 
 
 def sample_cloud(points: np.ndarray, num_points: int, seed: int = 0) -> np.ndarray:
@@ -66,7 +90,13 @@ def parse_intrinsics(value: str | None, image_size: tuple[int, int]) -> tuple[fl
     parts = value.split(",")
     if len(parts) != 4:
         raise ValueError(f"intrinsics must be 'fx,fy,cx,cy', got {value!r}")
-    return tuple(float(p) for p in parts)
+    try:
+        k = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"intrinsics must be four numbers 'fx,fy,cx,cy', got {value!r}") from None
+    if not all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
+        raise ValueError(f"intrinsics need finite values and fx, fy > 0, got {value!r}")
+    return k
 
 
 def rgbd_inputs(depth_path, mask_path, intrinsics, *, color_path=None, mask_id=None,
@@ -91,6 +121,7 @@ def rgbd_inputs(depth_path, mask_path, intrinsics, *, color_path=None, mask_id=N
     if ext is None:
         n = int(np.sum(obj & (depth > 0)))
         raise ValueError(f"the mask has {n} pixels with depth; more than {MIN_VALID_PIXELS} needed")
+    check_coordinates(ext["points"], f"{depth_path} back-projected with intrinsics {k}")
     return ext, color, k
 
 
@@ -103,8 +134,27 @@ def read_run_config(workdir: str, step: int | None = None):
     directory = os.path.join(os.path.abspath(workdir), "checkpoints")
     if not os.path.isdir(directory):
         raise FileNotFoundError(f"no checkpoints folder in {workdir!r} (train first: bin/train)")
-    with Checkpointer(directory, save_every=1) as ckpt:
-        return ml_collections.ConfigDict(ckpt.read_config(step))
+    with readable_checkpoint(workdir):
+        with Checkpointer(directory, save_every=1) as ckpt:
+            return ml_collections.ConfigDict(ckpt.read_config(step))
+
+
+@contextlib.contextmanager
+def readable_checkpoint(workdir: str):
+    """Re-raises any failure to read `workdir`'s checkpoint (missing or truncated items, bad
+    checksums, TensorStore errors) as a one-line ValueError naming its checkpoints folder;
+    FileNotFoundError (no checkpoint, no such step) passes through unchanged."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise
+    except Exception as e:
+        from compose_jax.evaluators.scoring import one_line
+
+        where = os.path.join(os.path.abspath(workdir), "checkpoints")
+        raise ValueError(
+            f"cannot read the checkpoint in {where}: {type(e).__name__}: {one_line(e, 400)}"
+        ) from e
 
 
 def category_names(config) -> tuple[str, ...]:
@@ -116,9 +166,14 @@ def predict(workdir: str, category: str, *, step: int | None = None, points_path
             picture: str | None = None, seed: int = 0) -> dict[str, Any]:  # fmt: skip
     """Pose and size of one object. Returns a JSON-ready dict (camera frame, metres).
 
+    Non-finite outputs (e.g. from a diverged checkpoint) are None in the returned dict, so it
+    always serialises as strict JSON; `non_finite_fields` lists them.
+
     Raises:
       FileNotFoundError: no checkpoint in `workdir`.
-      ValueError: unknown category, unreadable / empty / too small input, wrong input kind.
+      ValueError: unknown category, unreadable / empty / too small input, coordinates that are
+        not finite metres within ``MAX_ABS_COORD_M``, wrong input kind, or a checkpoint that
+        cannot be read (one line naming its folder).
     """
     from compose_jax._train_config import model_config
     from compose_jax.evaluators._predictor import Predictor
@@ -126,6 +181,7 @@ def predict(workdir: str, category: str, *, step: int | None = None, points_path
 
     if (points_path is None) == (depth_path is None):
         raise ValueError("give either a point-cloud file or a depth image (with a mask)")
+    cloud = load_point_cloud(points_path) if points_path is not None else None
     config = read_run_config(workdir, step)  # cheap: validate everything before the model loads
     names, mcfg = category_names(config), model_config(config)
     if category not in names:
@@ -134,14 +190,15 @@ def predict(workdir: str, category: str, *, step: int | None = None, points_path
     if points_path is not None:
         if mcfg.use_rgb:
             raise ValueError("this checkpoint is RGB-D: give --color/--depth/--mask, not a cloud")
-        x = {"points": sample_cloud(load_point_cloud(points_path), mcfg.num_points, seed)}
+        x = {"points": sample_cloud(cloud, mcfg.num_points, seed)}
     else:
         if mask_path is None:
             raise ValueError("--depth needs --mask")
         x, color, k = rgbd_inputs(depth_path, mask_path, intrinsics, color_path=color_path,
                                   mask_id=mask_id, num_points=mcfg.num_points,
                                   crop_size=mcfg.image_size, with_rgb=mcfg.use_rgb, seed=seed)  # fmt: skip
-    model, _ = load_model(workdir, step)
+    with readable_checkpoint(workdir):
+        model, _ = load_model(workdir, step)
     x["category"] = np.int32(names.index(category))
     out = {
         key: v[0] for key, v in Predictor(model, use_rgb=mcfg.use_rgb, batch_size=1)([x]).items()
@@ -167,10 +224,27 @@ def _result_json(category: str, out: dict[str, np.ndarray], num_points: int) -> 
     srt[:3, :3], srt[:3, 3] = s * rot, t
     return {
         "category": category,
-        "rotation": rot.tolist(),
-        "translation": t.tolist(),
-        "size": out["size"].astype(float).tolist(),
-        "scale": s,
-        "sRT": srt.tolist(),
+        "rotation": _finite_or_none(rot),
+        "translation": _finite_or_none(t),
+        "size": _finite_or_none(out["size"].astype(float)),
+        "scale": _finite_or_none(np.float64(s)),
+        "sRT": _finite_or_none(srt),
         "num_points": int(num_points),
     }
+
+
+def _finite_or_none(arr: np.ndarray):
+    """Nested lists of floats with None for every non-finite entry (strict JSON has no NaN)."""
+    arr = np.asarray(arr, np.float64)
+    if arr.ndim == 0:
+        return float(arr) if np.isfinite(arr) else None
+    return [_finite_or_none(a) for a in arr]
+
+
+def non_finite_fields(result: dict[str, Any]) -> list[str]:
+    """The keys of a `predict` result that hold a None (a non-finite network output)."""
+
+    def has_none(v):
+        return v is None or (isinstance(v, list) and any(has_none(a) for a in v))
+
+    return [k for k in ("rotation", "translation", "size", "scale", "sRT") if has_none(result[k])]

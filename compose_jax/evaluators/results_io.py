@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from compose_jax.data.safe_pickle import safe_load
+from compose_jax.evaluators._ids import check_integer_ids
 
 _REQUIRED = ("gt_class_ids", "gt_RTs", "gt_scales", "pred_class_ids", "pred_RTs", "pred_scales",
              "pred_scores")  # fmt: skip
@@ -46,14 +47,16 @@ def normalize_result(result: Mapping[str, Any], where: str = "result") -> dict[s
       dict with the same keys; ids int64, everything else float64.
 
     Raises:
-      ValueError: a key is missing, a shape is wrong, or an RT's last row is not [0, 0, 0, 1]
-        (the published evaluators print the RT and exit there).
+      ValueError: a key is missing, a shape is wrong, class ids are not integers (1.5 is never
+        truncated), or an RT's last row is not [0, 0, 0, 1] (the published evaluators print the
+        RT and exit there).
     """
     missing = [k for k in _REQUIRED if k not in result]
     if missing:
         raise ValueError(f"{where}: result dict lacks keys {missing}; has {sorted(result)}")
     out: dict[str, np.ndarray] = {}
     for side in ("gt", "pred"):
+        check_integer_ids(result[f"{side}_class_ids"], f"{side}_class_ids", where)
         ids = np.asarray(result[f"{side}_class_ids"]).reshape(-1).astype(np.int64)
         n = ids.shape[0]
         out[f"{side}_class_ids"] = ids

@@ -112,9 +112,11 @@ def evaluate_checkpoint(
     """
     from compose_jax._train_config import model_config
     from compose_jax.evaluators._predictor import Predictor
+    from compose_jax.evaluators.predict import readable_checkpoint
     from compose_jax.train import load_model
 
-    model, run_config = load_model(workdir, step)
+    with readable_checkpoint(workdir):  # a corrupt checkpoint is a one-line ValueError
+        model, run_config = load_model(workdir, step)
     mcfg = model_config(run_config)
     data_cfg = (config if config is not None else run_config).data
     step = step if step is not None else _latest_step(workdir)

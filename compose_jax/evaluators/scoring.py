@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
 from compose_jax.evaluators._metrics import NocsMetrics
 from compose_jax.evaluators.nocs import NocsEvaluator
-from compose_jax.evaluators.results_io import iter_result_files
+from compose_jax.evaluators.results_io import read_result_pickle
 from compose_jax.evaluators.tables import nocs_table_markdown
 
 
@@ -19,10 +20,18 @@ def score_results_dir(
     """Scores every `*.pkl` in `directory` (sorted path order) and returns (metrics, markdown).
 
     Writes `metrics.to_dict()` to `json_path` and the AP curves to `plot_path` when given.
+
+    Raises:
+      ValueError: a missing or empty directory, or any file that cannot be read or checked
+        (refused by the restricted unpickler, truncated, not a result dict, wrong shapes or
+        types, class ids out of range or not integers); the message is one line naming the file.
     """
     evaluator = NocsEvaluator(preset, iou_mode=iou_mode, tie_order=tie_order, curves=True)
-    for path, result in iter_result_files(directory):
-        evaluator.add(result, where=path)
+    for path in result_paths(directory):
+        with _naming(path):
+            results = read_result_pickle(path)
+            for result in results:
+                evaluator.add(result, where=path)
     metrics = evaluator.compute()
     if json_path is not None:
         with open(json_path, "w") as f:
@@ -32,3 +41,37 @@ def score_results_dir(
 
         plot_ap_curves(metrics, plot_path)
     return metrics, nocs_table_markdown(metrics)
+
+
+def result_paths(directory: str | os.PathLike) -> list[str]:
+    """The `*.pkl` files of `directory` in sorted() path order (as `iter_result_files`).
+
+    Raises:
+      ValueError: the directory does not exist or holds no `*.pkl` file.
+    """
+    directory = os.fspath(directory)
+    if not os.path.isdir(directory):
+        raise ValueError(f"results directory {directory!r} does not exist")
+    paths = sorted(os.path.join(directory, n) for n in os.listdir(directory) if n.endswith(".pkl"))
+    if not paths:
+        raise ValueError(f"results directory {directory!r} holds no *.pkl files")
+    return paths
+
+
+def one_line(err: BaseException, limit: int = 500) -> str:
+    """`str(err)` on one line (whitespace runs collapsed), cut to `limit` characters."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+@contextlib.contextmanager
+def _naming(path: str):
+    """Re-raises any failure while reading / scoring `path` as a one-line ValueError naming it
+    (the restricted unpickler's refusal is an UnpicklingError, bad values give TypeErrors, ...)."""
+    try:
+        yield
+    except Exception as e:
+        msg = one_line(e)
+        if path in msg:
+            raise ValueError(msg) from e
+        raise ValueError(f"{path}: {type(e).__name__}: {msg}") from e

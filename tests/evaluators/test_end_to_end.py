@@ -145,3 +145,35 @@ def test_rgbd_inputs_back_project_the_masked_depth(tmp_path):
     with pytest.raises(ValueError, match="pixels with depth"):
         rgbd_inputs(str(tmp_path / "d.png"), str(tmp_path / "m.png"), "camera25", mask_id=9,
                     num_points=64, crop_size=32, with_rgb=False)  # fmt: skip
+
+
+def _corrupt_copy(workdir, dest, how):
+    import shutil
+
+    shutil.copytree(workdir, dest)
+    step_dir = max((p for p in (dest / "checkpoints").iterdir() if p.name.isdigit()),
+                   key=lambda p: int(p.name))  # fmt: skip
+    if how == "truncate":  # the largest array chunk of the state, cut in half
+        chunk = max((p for p in (step_dir / "state").rglob("*") if p.is_file()),
+                    key=lambda p: p.stat().st_size)  # fmt: skip
+        chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
+    else:  # the stored run config item is gone
+        shutil.rmtree(step_dir / "config")
+    return str(dest)
+
+
+@pytest.mark.parametrize("how", ["truncate", "no_config"])
+def test_bins_on_a_corrupt_checkpoint_exit_2_with_one_line(workdir, tmp_path, how):
+    # Regression (issue 12): a corrupt checkpoint was a TensorStore / Orbax traceback (status 1).
+    bad = _corrupt_copy(workdir, tmp_path / "wd", how)
+    np.save(tmp_path / "ok.npy", np.random.default_rng(0).normal(size=(200, 3)) * 0.05 + 0.5)
+    if how == "truncate":
+        proc = _run("bin/predict", "--workdir", bad, "--category", "mug", "--points",
+                    str(tmp_path / "ok.npy"))  # fmt: skip
+    else:
+        proc = _run("bin/evaluate", "--workdir", bad, "--num_frames", "1", "--occlusion", "0")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr and proc.stdout == "", proc.stderr[-3000:]
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "cannot read the checkpoint in" in errors[0], proc.stderr[-3000:]
+    assert os.path.join(bad, "checkpoints") in errors[0]
