@@ -11,6 +11,7 @@ copy, BatchNorm's statistics update fails with a TraceContextError).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -56,7 +57,8 @@ def _float_leaves(tree: Any) -> list[jax.Array]:
 def all_finite(*trees: Any) -> jax.Array:
     """() bool: every floating leaf of every tree is free of NaN and inf."""
     flags = [jnp.all(jnp.isfinite(x)) for t in trees for x in _float_leaves(t)]
-    return jnp.all(jnp.stack(flags)) if flags else jnp.asarray(True)
+    # a chain of scalar ands, not a stack: a concatenate of ~900 reductions compiles slowly
+    return functools.reduce(jnp.logical_and, flags, jnp.asarray(True))
 
 
 def max_abs(tree: Any) -> jax.Array:
@@ -64,7 +66,8 @@ def max_abs(tree: Any) -> jax.Array:
     leaves = _float_leaves(tree)
     if not leaves:
         return jnp.asarray(0.0, jnp.float32)
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(x)).astype(jnp.float32) for x in leaves]))
+    maxima = [jnp.max(jnp.abs(x)).astype(jnp.float32) for x in leaves]
+    return functools.reduce(jnp.maximum, maxima)  # NaN propagates through jnp.maximum
 
 
 def make_train_step(
@@ -131,15 +134,20 @@ def make_train_step(
             if max_abs_param:
                 ok = ok & (param_max <= max_abs_param)
 
-        def keep_if_bad(new, old):
-            return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
-
+        # One lax.cond over the whole state, not a jnp.where per leaf: with `ok` depending on
+        # every new leaf, ~900 per-leaf selects made XLA CPU's fusion pass super-linear (600
+        # leaves: minutes of compile time; the cond: ~1 s; docs/performance.md).
+        params, rest, opt_state = jax.lax.cond(
+            ok,
+            lambda: (new_params, new_rest, new_opt),
+            lambda: (state.params, state.rest, state.opt_state),
+        )
         streak = jnp.where(ok, 0, state.nonfinite_streak + 1).astype(jnp.int32)
         new_state = TrainState(
             step=state.step + 1,
-            params=keep_if_bad(new_params, state.params),
-            rest=keep_if_bad(new_rest, state.rest),
-            opt_state=keep_if_bad(new_opt, state.opt_state),
+            params=params,
+            rest=rest,
+            opt_state=opt_state,
             nonfinite_streak=streak,
             nonfinite_total=state.nonfinite_total + (~ok).astype(jnp.int32),
         )
