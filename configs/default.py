@@ -1,10 +1,12 @@
 """The main job: ComPose (paper architecture, depth-only, D = 128) on the procedural benchmark.
 
 Sized so `bin/train --config configs/default.py --workdir runs/demo` finishes on a 2-core CPU in
-about a quarter of an hour and visibly learns (docs/readme_train.md says what it reaches). The
+about a quarter of an hour and visibly learns (the README's "The main job" says what it reaches). The
 network is the paper's; only the run is shorter and the batch smaller than the paper's 200k x 24.
 
 Variants (`--config configs/default.py:VARIANT[,VARIANT]`):
+  long       a few hours on a 2-core CPU: the paper's batch 24, 2,400 steps, 100 warm-up steps,
+             validation on 32 frames every 200 steps (README "Rotation");
   paper      the paper's schedule on the procedural data: batch 24, 200k steps (for a GPU);
   rgbd       the RGB-D network (D = 256, image branch) on procedural colour crops;
   runlocal   tiny widths and six steps, for smoke runs and tests;
@@ -22,14 +24,23 @@ def get_config(arg=None):
     c.data.val_frames = 16
     # two objects per scene keep mutual occlusion and halve the rendering cost of the demo
     c.data.max_objects = 2
-    c.optim.warmup_steps = 20
-    c.train.num_steps = 200
-    c.train.log_every = 5
+    c.optim.warmup_steps = 25
+    c.train.num_steps = 500
+    c.train.log_every = 10
     c.train.plot_every = 2
     c.train.eval_every = 100
     c.train.eval_batches = 0
     c.train.checkpoint_every = 50
     names = [a for a in (arg or "").split(",") if a]
+    if "long" in names:
+        names.remove("long")
+        c.data.batch_size, c.data.num_workers = 24, 2
+        c.data.val_frames = 32
+        c.optim.warmup_steps = 100
+        c.train.num_steps = 2400
+        c.train.log_every = 20
+        c.train.eval_every = 200
+        c.train.checkpoint_every = 100
     if "paper" in names:
         names.remove("paper")
         full = base_config()

@@ -42,6 +42,11 @@ def test_paper_settings():
     assert 0 < c.optim.warmup_steps <= 2000
     d = parse([f"--config={CONFIGS / 'default.py'}:paper"])
     assert (d.data.batch_size, d.train.num_steps, d.data.dataset) == (24, 200_000, "procedural")
+    main = parse([f"--config={CONFIGS / 'default.py'}"])  # the README's main job
+    assert (main.data.batch_size, main.train.num_steps) == (8, 500)
+    long = parse([f"--config={CONFIGS / 'default.py'}:long"])  # the paper's batch, hours on a CPU
+    assert (long.data.batch_size, long.train.num_steps, long.optim.warmup_steps) == (24, 2400, 100)
+    assert model_config(long) == model_config(main)  # same network, longer run
 
 
 def test_overrides_and_unknown_keys():
