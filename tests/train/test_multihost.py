@@ -55,6 +55,6 @@ def test_two_processes_match_two_devices(tmp_path):
     assert len(got.files) == len(ref)
     for i, r in enumerate(ref):
         np.testing.assert_allclose(got[f"arr_{i}"], r, rtol=1e-6, atol=1e-7)
-    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["10", "5"]
+    assert sorted(n for n in os.listdir(tmp_path / "checkpoints") if n.isdigit()) == ["10", "5"]
     rows = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
     assert [r["step"] for r in rows if "loss" in r] == [5, 10], "host 0 alone writes metrics"

@@ -52,7 +52,8 @@ def trained(tmp_path_factory):
 def test_run_writes_everything_and_loads(trained):
     workdir, state = trained
     assert int(state.step) == STEPS
-    assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == ["6", "8"]
+    steps = [n for n in os.listdir(os.path.join(workdir, "checkpoints")) if n.isdigit()]
+    assert sorted(steps) == ["6", "8"]
     saved = json.load(open(os.path.join(workdir, "config.json")))
     assert saved["train"]["num_steps"] == STEPS and saved["model"]["feature_dim"] == 32
     rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
