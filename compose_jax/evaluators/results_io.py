@@ -132,8 +132,8 @@ def read_result_pickle(path: str | os.PathLike) -> list[dict[str, np.ndarray]]:
     return [normalize_result(item, where=str(path)) for item in items]
 
 
-def iter_result_files(directory: str | os.PathLike) -> Iterator[tuple[str, dict]]:
-    """Yields (path, normalised result) for every `*.pkl` in `directory`, in sorted() path order.
+def result_paths(directory: str | os.PathLike) -> list[str]:
+    """The `*.pkl` files of `directory` in sorted() path order.
 
     Raises:
       ValueError: the directory does not exist or holds no `*.pkl` file.
@@ -144,7 +144,16 @@ def iter_result_files(directory: str | os.PathLike) -> Iterator[tuple[str, dict]
     paths = sorted(os.path.join(directory, n) for n in os.listdir(directory) if n.endswith(".pkl"))
     if not paths:
         raise ValueError(f"results directory {directory!r} holds no *.pkl files")
-    for path in paths:
+    return paths
+
+
+def iter_result_files(directory: str | os.PathLike) -> Iterator[tuple[str, dict]]:
+    """Yields (path, normalised result) for every `*.pkl` in `directory`, in sorted() path order.
+
+    Raises:
+      ValueError: the directory does not exist or holds no `*.pkl` file.
+    """
+    for path in result_paths(directory):
         for result in read_result_pickle(path):
             yield path, result
 

@@ -8,7 +8,7 @@ import os
 
 from compose_jax.evaluators._metrics import NocsMetrics
 from compose_jax.evaluators.nocs import NocsEvaluator
-from compose_jax.evaluators.results_io import read_result_pickle
+from compose_jax.evaluators.results_io import read_result_pickle, result_paths
 from compose_jax.evaluators.tables import nocs_table_markdown
 
 
@@ -41,21 +41,6 @@ def score_results_dir(
 
         plot_ap_curves(metrics, plot_path)
     return metrics, nocs_table_markdown(metrics)
-
-
-def result_paths(directory: str | os.PathLike) -> list[str]:
-    """The `*.pkl` files of `directory` in sorted() path order (as `iter_result_files`).
-
-    Raises:
-      ValueError: the directory does not exist or holds no `*.pkl` file.
-    """
-    directory = os.fspath(directory)
-    if not os.path.isdir(directory):
-        raise ValueError(f"results directory {directory!r} does not exist")
-    paths = sorted(os.path.join(directory, n) for n in os.listdir(directory) if n.endswith(".pkl"))
-    if not paths:
-        raise ValueError(f"results directory {directory!r} holds no *.pkl files")
-    return paths
 
 
 def one_line(err: BaseException, limit: int = 500) -> str:
