@@ -89,7 +89,13 @@ def main(argv=()):
     print(f"bf16 vs f32 rotation (deg):      {stats(angle(h.rotation, f.rotation))}")
     print(f"bf16 vs f32 translation (mm):    {stats(1e3 * np.linalg.norm(h.translation - f.translation, axis=-1))}")  # fmt: skip
     print(f"bf16 vs f32 scale (relative):    {stats(np.abs(h.scale / f.scale - 1))}")
-    print(f"bf16 vs f32 NOCS |diff|:         {stats(np.abs(h.o_kpt - f.o_kpt).max(axis=(1, 2)))}")
+    # the keypoint selection is a top-k over candidate scores: bf16 can pick other candidates,
+    # so NOCS is compared only where both modes selected the same keypoints
+    same = np.all(f.selected == h.selected, axis=1)
+    print(f"same keypoints selected:         {int(same.sum())} of {a.instances} instances")
+    if same.any():
+        diff = np.abs(h.o_kpt - f.o_kpt)[same].max(axis=(1, 2))
+        print(f"bf16 vs f32 NOCS |diff| (those): {stats(diff)}")
     for name, o in (("float32", f), ("bfloat16", h)):
         rot = angle(o.rotation, gt_r)
         tr = 100 * np.linalg.norm(o.translation - gt_t, axis=-1)
