@@ -132,6 +132,16 @@ def _plain_dtype(dtype, source, what):
     return fresh
 
 
+def _exact_nbytes(src, data, shape, dtype):
+    """prod(shape) * itemsize, after checking that `data` holds exactly that many bytes."""
+    nbytes = math.prod(shape) * dtype.itemsize
+    if len(data) != nbytes:
+        raise UnsafePickleError(
+            f"{src}: {len(data)} data bytes for shape {shape} of {dtype} ({nbytes} bytes)"
+        )
+    return nbytes
+
+
 def _shape(shape, source, what):
     if type(shape) is not tuple or len(shape) > 32:
         raise UnsafePickleError(f"{source}: {what}: expected a shape tuple, got {shape!r:.80}")
@@ -369,11 +379,7 @@ class _RestrictedUnpickler(_U):
         shape = _shape(shape, self._source, "ndarray shape")
         dtype = _plain_dtype(dtype, self._source, "ndarray dtype")
         data = _raw_bytes(data, self._source, "ndarray data")
-        nbytes = math.prod(shape) * dtype.itemsize
-        if len(data) != nbytes:
-            raise UnsafePickleError(
-                f"{src}: {len(data)} data bytes for shape {shape} of {dtype} ({nbytes} bytes)"
-            )
+        nbytes = _exact_nbytes(src, data, shape, dtype)
         if fortran not in (True, False, 0, 1):
             raise UnsafePickleError(f"{src}: bad fortran flag {fortran!r:.40}")
         self._charge(nbytes + 112, "ndarray")
@@ -387,11 +393,7 @@ class _RestrictedUnpickler(_U):
             raise UnsafePickleError(f"{src}: expected bytes, got {type(buf).__name__}")
         shape = _shape(shape, self._source, "_frombuffer shape")
         dtype = _plain_dtype(dtype, self._source, "_frombuffer dtype")
-        nbytes = math.prod(shape) * dtype.itemsize
-        if len(buf) != nbytes:
-            raise UnsafePickleError(
-                f"{src}: {len(buf)} bytes for shape {shape} of {dtype} ({nbytes} bytes)"
-            )
+        _exact_nbytes(src, buf, shape, dtype)
         self._charge(112, "_frombuffer")  # a view of the buffer already charged
         return np.frombuffer(buf, dtype=dtype).reshape(shape, order=order)
 
