@@ -42,7 +42,7 @@ def main(argv=()):
     import numpy as np
     from flax import nnx
 
-    from compose_jax import ops
+    from compose_jax.diagnose import rotation_error_deg
     from compose_jax.train import load_model
 
     model, config = load_model(a.workdir)
@@ -68,15 +68,16 @@ def main(argv=()):
         outs[dtype], times[dtype] = jax.device_get(out), statistics.median(ts)
 
     f, h = outs["float32"], outs["bfloat16"]
-    sym = np.isin(batch["category"], config.data.symmetric_categories) | (
-        (batch["category"] == 5) & ~batch["handle_visible"]
-    )
 
-    def angle(r1, r2):
-        return np.where(
-            sym,
-            np.degrees(np.asarray(ops.y_axis_angle(jnp.asarray(r1), jnp.asarray(r2)))),
-            np.degrees(np.asarray(ops.geodesic_angle(jnp.asarray(r1), jnp.asarray(r2)))),
+    def angle(r1, r2):  # the validation's symmetry-aware rule
+        return np.asarray(
+            rotation_error_deg(
+                jnp.asarray(r1),
+                jnp.asarray(r2),
+                jnp.asarray(batch["category"]),
+                jnp.asarray(batch["handle_visible"]),
+                tuple(config.data.symmetric_categories),
+            )
         )
 
     def stats(x):

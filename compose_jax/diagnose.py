@@ -43,7 +43,7 @@ from compose_jax.data import ProceduralDataset, collate
 from compose_jax.data._constants import CATEGORIES
 from compose_jax.losses import SYMMETRIC_CATEGORIES, nocs_targets
 
-__all__ = ["fixed_batch", "overfit", "rotation_diagnostics"]
+__all__ = ["fixed_batch", "overfit", "rotation_diagnostics", "rotation_error_deg"]
 
 _MUG = 5
 
@@ -103,7 +103,10 @@ def _rms_spread(x):
     return jnp.sqrt(jnp.mean(jnp.sum(centred**2, axis=-1), axis=1))
 
 
-def _rotation_error_deg(pred, gt, category, handle_visible, symmetric):
+def rotation_error_deg(pred, gt, category, handle_visible, symmetric):
+    """(B,) degrees between rotations (B, 3, 3): the y-axis angle for `symmetric` category ids
+    and for mugs whose handle is hidden (the NOCS rule; `handle_visible` (B,) bool or None),
+    the geodesic angle otherwise."""
     sym = jnp.isin(category, jnp.asarray(symmetric, category.dtype))
     if handle_visible is not None:
         sym = sym | ((category == _MUG) & ~handle_visible)
@@ -135,8 +138,8 @@ def rotation_diagnostics(output, batch, *, symmetric=SYMMETRIC_CATEGORIES) -> di
     sv = jnp.linalg.svd(o_c, compute_uv=False)
     trans_cm = 100.0 * jnp.linalg.norm(output.translation - batch["translation"], axis=-1)
     return {
-        "rot_err_deg": _rotation_error_deg(output.rotation, batch["rotation"], cat, hv, symmetric),
-        "oracle_rot_err_deg": _rotation_error_deg(
+        "rot_err_deg": rotation_error_deg(output.rotation, batch["rotation"], cat, hv, symmetric),
+        "oracle_rot_err_deg": rotation_error_deg(
             oracle.rotation, batch["rotation"], cat, hv, symmetric
         ),
         "trans_err_cm": trans_cm,
@@ -232,7 +235,7 @@ def overfit(
         diag = rotation_diagnostics(out, b, symmetric=symmetric)
         out_train, new_rest = forward(trainer.graphdef, state.params, state.rest, b, train=True)
         diag.update(_batch_norm_gaps(state.rest, new_rest, momentum))
-        diag["rot_err_deg_trainbn"] = _rotation_error_deg(
+        diag["rot_err_deg_trainbn"] = rotation_error_deg(
             out_train.rotation,
             b["rotation"],
             b["category"],

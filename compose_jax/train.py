@@ -44,6 +44,7 @@ from compose_jax._train_state import (
 )
 from compose_jax._train_step import make_eval_step, make_train_step, replicate
 from compose_jax.checkpoint import Checkpointer, CorruptCheckpointError
+from compose_jax.diagnose import rotation_error_deg
 from compose_jax.losses import compose_loss
 from compose_jax.models import ComPoseConfig, create_model, loss_kwargs
 from compose_jax.sharding import make_mesh, shard_batch
@@ -227,15 +228,9 @@ def _eval_fn(model, batch, *, kwargs, symmetric, category_names=()):
     )
     total, terms = compose_loss(out, batch, **kwargs)
     cat = batch["category"]
-    sym = jnp.isin(cat, jnp.asarray(symmetric, jnp.int32))
-    if "handle_visible" in batch:  # NOCS rule: a mug whose handle is hidden counts as symmetric
-        sym = sym | ((cat == 5) & ~batch["handle_visible"])
-    rot = jnp.where(
-        sym,
-        ops.y_axis_angle(out.rotation, batch["rotation"]),
-        ops.geodesic_angle(out.rotation, batch["rotation"]),
+    rot_deg = rotation_error_deg(
+        out.rotation, batch["rotation"], cat, batch.get("handle_visible"), symmetric
     )
-    rot_deg = jnp.degrees(rot)
     trans_cm = 100.0 * jnp.linalg.norm(out.translation - batch["translation"], axis=-1)
     cd = ops.chamfer_distance(out.p_com, batch["model_obs"], squared=True).distance
     metrics = {
