@@ -5,7 +5,7 @@ about a quarter of an hour and visibly learns (the README's "The main job" says 
 network is the paper's; only the run is shorter and the batch smaller than the paper's 200k x 24.
 
 Variants (`--config configs/default.py:VARIANT[,VARIANT]`):
-  long       a few hours on a 2-core CPU: the paper's batch 24, 2,400 steps, 100 warm-up steps,
+  long       about 2 h on a quiet 2-core CPU: the paper's batch 24, 1,600 steps, 100 warm-up steps,
              validation on 32 frames every 200 steps (README "Rotation");
   paper      the paper's schedule on the procedural data: batch 24, 200k steps (for a GPU);
   rgbd       the RGB-D network (D = 256, image branch) on procedural colour crops;
@@ -37,7 +37,7 @@ def get_config(arg=None):
         c.data.batch_size, c.data.num_workers = 24, 2
         c.data.val_frames = 32
         c.optim.warmup_steps = 100
-        c.train.num_steps = 2400
+        c.train.num_steps = 1600
         c.train.log_every = 20
         c.train.eval_every = 200
         c.train.checkpoint_every = 100

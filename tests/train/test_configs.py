@@ -46,7 +46,7 @@ def test_paper_settings():
     main = parse([f"--config={CONFIGS / 'default.py'}"])  # the README's main job
     assert (main.data.batch_size, main.train.num_steps) == (8, 500)
     long = parse([f"--config={CONFIGS / 'default.py'}:long"])  # the paper's batch, hours on a CPU
-    assert (long.data.batch_size, long.train.num_steps, long.optim.warmup_steps) == (24, 2400, 100)
+    assert (long.data.batch_size, long.train.num_steps, long.optim.warmup_steps) == (24, 1600, 100)
     assert model_config(long) == model_config(main)  # same network, longer run
 
 
