@@ -98,6 +98,31 @@ def read_metrics(path: str) -> list[dict]:
     return rows
 
 
+# Keys of a train row that are bookkeeping, not loss terms (the "loss terms" panel leaves them out).
+_NOT_LOSS_TERMS = frozenset(
+    {
+        "split",
+        "step",
+        "lr",
+        "grad_norm",
+        "skipped",
+        "skipped_instances",
+        "nonfinite_total",
+        "nonfinite_streak",
+        "step_time_s",
+        "steps_per_s",
+        "loss",
+        "first_step_s",
+    }
+)
+
+
+def loss_terms(train_rows) -> list:
+    """The loss-term keys found in the train rows of metrics.jsonl, sorted (counters, timings,
+    lr and grad norm excluded)."""
+    return sorted({k for r in train_rows for k in r if k not in _NOT_LOSS_TERMS})
+
+
 def plot_curves(metrics_path: str, png_path: str) -> None:
     """Training curves from metrics.jsonl: train/val loss, each loss term, grad norm and lr, and
     the validation rotation error per category when metrics.jsonl has those rows."""
@@ -113,20 +138,7 @@ def plot_curves(metrics_path: str, png_path: str) -> None:
     val = [r for r in rows if r.get("split") == "val"]
     if not train:
         return
-    skip = {
-        "split",
-        "step",
-        "lr",
-        "grad_norm",
-        "skipped",
-        "nonfinite_total",
-        "nonfinite_streak",
-        "step_time_s",
-        "steps_per_s",
-        "loss",
-        "first_step_s",
-    }
-    terms = sorted({k for r in train for k in r if k not in skip})
+    terms = loss_terms(train)
 
     def series(rs, key):
         pts = [(r["step"], r[key]) for r in rs if r.get(key) is not None]

@@ -18,6 +18,7 @@ from flax import nnx
 from compose_jax.checkpoint import Checkpointer
 from compose_jax.sharding import replicate
 from compose_jax.train.loop import NonFiniteLossError, run_training
+from compose_jax.train.metrics import loss_terms
 from compose_jax.train.optim import make_optimizer, make_schedule
 from compose_jax.train.state import create_train_state, state_to_tree
 from compose_jax.train.step import make_eval_step, make_train_step
@@ -152,6 +153,9 @@ def test_logs_plots_and_retention(tmp_path):
     assert "first_step_s" in [r for r in rows if r["split"] == "train"][0]
     png = open(os.path.join(wd, "training_curves.png"), "rb").read(8)
     assert png.startswith(b"\x89PNG")
+    # the loss-terms panel holds the loss terms only, not the loader's counters or timings
+    counters = {"split": "train", "step": 13, "skipped_instances": 4, "nonfinite_streak": 0}
+    assert loss_terms(tr + [counters]) == ["abs", "mse"]
 
 
 def test_nonfinite_streak_stops_and_keeps_last_good_checkpoint(tmp_path):
