@@ -14,33 +14,45 @@ from ml_collections import config_flags
 
 from compose_jax.cli import use_compile_cache
 
-_RESULTS = flags.DEFINE_string("results", None, "folder of per-image result pickles (*.pkl)")
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "run config whose data section picks the test set"
-)
-_WORKDIR = flags.DEFINE_string("workdir", None, "training folder with checkpoints/")
-_STEP = flags.DEFINE_integer("checkpoint", None, "checkpoint step (default: newest)")
-_OUT = flags.DEFINE_string("out_dir", None, "output folder (default: WORKDIR/eval_STEP)")
-_FRAMES = flags.DEFINE_integer("num_frames", 100, "test frames (procedural) / cap (real data)")
-_OCC = flags.DEFINE_float("occlusion", 0.25, "OccAug fraction of the second pass; 0 skips it")
-_BATCH = flags.DEFINE_integer("batch_size", 8, "inference batch")
-_EXAMPLES = flags.DEFINE_integer("examples", 4, "instances in the example sheet")
-_SPEED = flags.DEFINE_bool("speed", False, "also time the network at batch 1 and --batch_size")
-_PRESET = flags.DEFINE_string(
-    "preset",
-    None,
-    "dpdn (Self-DPDN/AG-Pose; default), nocs2019, spd, housecat6d (default for "
-    "a HouseCat6D checkpoint)",
-)
-_IOU = flags.DEFINE_enum("iou", "legacy", ["legacy", "aabb"], "3-D IoU definition")
-_TIES = flags.DEFINE_enum(
-    "tie_order",
-    None,
-    ["numpy", "stable"],
-    "ranking of equal scores (default: numpy for --results, stable otherwise)",
-)
-_JSON = flags.DEFINE_string("json", None, "--results: write the metrics as JSON here")
-_PLOT = flags.DEFINE_string("plot", None, "--results: write AP-versus-threshold curves here")
+_FLAGS_DEFINED = False
+
+
+def _define_flags() -> None:
+    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
+    the import, so several cli modules can be imported in one process (a notebook, a test)
+    without colliding on the names they share (--config, --workdir, --out)."""
+    global _FLAGS_DEFINED, _RESULTS, _CONFIG, _WORKDIR, _STEP, _OUT, _FRAMES, _OCC, _BATCH
+    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT
+    if _FLAGS_DEFINED:
+        return
+    _RESULTS = flags.DEFINE_string("results", None, "folder of per-image result pickles (*.pkl)")
+    _CONFIG = config_flags.DEFINE_config_file(
+        "config", None, "run config whose data section picks the test set"
+    )
+    _WORKDIR = flags.DEFINE_string("workdir", None, "training folder with checkpoints/")
+    _STEP = flags.DEFINE_integer("checkpoint", None, "checkpoint step (default: newest)")
+    _OUT = flags.DEFINE_string("out_dir", None, "output folder (default: WORKDIR/eval_STEP)")
+    _FRAMES = flags.DEFINE_integer("num_frames", 100, "test frames (procedural) / cap (real data)")
+    _OCC = flags.DEFINE_float("occlusion", 0.25, "OccAug fraction of the second pass; 0 skips it")
+    _BATCH = flags.DEFINE_integer("batch_size", 8, "inference batch")
+    _EXAMPLES = flags.DEFINE_integer("examples", 4, "instances in the example sheet")
+    _SPEED = flags.DEFINE_bool("speed", False, "also time the network at batch 1 and --batch_size")
+    _PRESET = flags.DEFINE_string(
+        "preset",
+        None,
+        "dpdn (Self-DPDN/AG-Pose; default), nocs2019, spd, housecat6d (default for "
+        "a HouseCat6D checkpoint)",
+    )
+    _IOU = flags.DEFINE_enum("iou", "legacy", ["legacy", "aabb"], "3-D IoU definition")
+    _TIES = flags.DEFINE_enum(
+        "tie_order",
+        None,
+        ["numpy", "stable"],
+        "ranking of equal scores (default: numpy for --results, stable otherwise)",
+    )
+    _JSON = flags.DEFINE_string("json", None, "--results: write the metrics as JSON here")
+    _PLOT = flags.DEFINE_string("plot", None, "--results: write AP-versus-threshold curves here")
+    _FLAGS_DEFINED = True
 
 
 def main(argv):
@@ -96,6 +108,7 @@ def main(argv):
 
 def run() -> None:
     """Entry point of `compose-evaluate` (and `bin/evaluate`)."""
+    _define_flags()
     app.run(lambda argv: sys.exit(main(argv)))
 
 

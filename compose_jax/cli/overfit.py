@@ -18,14 +18,25 @@ from ml_collections import config_flags
 
 from compose_jax.cli import use_compile_cache
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (file.py[:variant]).")
-_OUT = flags.DEFINE_string("out", None, "Output folder.")
-_STEPS = flags.DEFINE_integer("steps", 300, "Training steps on the fixed batch.")
-_LOG = flags.DEFINE_integer("log_every", 10, "Diagnostics interval (steps).")
-_CATS = flags.DEFINE_string("categories", "mug,laptop,camera", "Comma-separated categories.")
-_PER = flags.DEFINE_integer("per_category", 2, "Instances (views) per category.")
-_SEED = flags.DEFINE_integer("data_seed", 0, "Procedural seed of the fixed batch.")
-flags.mark_flags_as_required(["config", "out"])
+_FLAGS_DEFINED = False
+
+
+def _define_flags() -> None:
+    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
+    the import, so several cli modules can be imported in one process (a notebook, a test)
+    without colliding on the names they share (--config, --workdir, --out)."""
+    global _FLAGS_DEFINED, _CONFIG, _OUT, _STEPS, _LOG, _CATS, _PER, _SEED
+    if _FLAGS_DEFINED:
+        return
+    _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (file.py[:variant]).")
+    _OUT = flags.DEFINE_string("out", None, "Output folder.")
+    _STEPS = flags.DEFINE_integer("steps", 300, "Training steps on the fixed batch.")
+    _LOG = flags.DEFINE_integer("log_every", 10, "Diagnostics interval (steps).")
+    _CATS = flags.DEFINE_string("categories", "mug,laptop,camera", "Comma-separated categories.")
+    _PER = flags.DEFINE_integer("per_category", 2, "Instances (views) per category.")
+    _SEED = flags.DEFINE_integer("data_seed", 0, "Procedural seed of the fixed batch.")
+    flags.mark_flags_as_required(["config", "out"])
+    _FLAGS_DEFINED = True
 
 
 def main(argv):
@@ -79,6 +90,7 @@ def main(argv):
 
 def run() -> None:
     """Entry point of `compose-overfit` (and `bin/overfit`)."""
+    _define_flags()
     app.run(lambda argv: sys.exit(main(argv)))
 
 

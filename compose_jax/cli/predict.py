@@ -18,18 +18,32 @@ from absl import app, flags
 
 from compose_jax.cli import use_compile_cache
 
-_WORKDIR = flags.DEFINE_string("workdir", None, "training folder with checkpoints/")
-_STEP = flags.DEFINE_integer("checkpoint", None, "checkpoint step (default: newest)")
-_CATEGORY = flags.DEFINE_string("category", None, "category name, e.g. mug")
-_POINTS = flags.DEFINE_string("points", None, "point cloud: .npy (P, 3) or any file trimesh reads")
-_DEPTH = flags.DEFINE_string("depth", None, "depth PNG (uint16 millimetres)")
-_MASK = flags.DEFINE_string("mask", None, "mask PNG (object = non-zero, or == --mask_id)")
-_MASK_ID = flags.DEFINE_integer("mask_id", None, "instance id of the object in --mask")
-_COLOR = flags.DEFINE_string("color", None, "colour image (for RGB-D models and the picture)")
-_K = flags.DEFINE_string("intrinsics", None, "fx,fy,cx,cy or camera25 / real275")
-_OUT = flags.DEFINE_string("out", None, "write a picture (PNG) here")
-_SEED = flags.DEFINE_integer("seed", 0, "seed of the point sampling")
-flags.mark_flags_as_required(["workdir", "category"])
+_FLAGS_DEFINED = False
+
+
+def _define_flags() -> None:
+    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
+    the import, so several cli modules can be imported in one process (a notebook, a test)
+    without colliding on the names they share (--config, --workdir, --out)."""
+    global _FLAGS_DEFINED, _WORKDIR, _STEP, _CATEGORY, _POINTS, _DEPTH, _MASK, _MASK_ID, _COLOR, _K
+    global _OUT, _SEED
+    if _FLAGS_DEFINED:
+        return
+    _WORKDIR = flags.DEFINE_string("workdir", None, "training folder with checkpoints/")
+    _STEP = flags.DEFINE_integer("checkpoint", None, "checkpoint step (default: newest)")
+    _CATEGORY = flags.DEFINE_string("category", None, "category name, e.g. mug")
+    _POINTS = flags.DEFINE_string(
+        "points", None, "point cloud: .npy (P, 3) or any file trimesh reads"
+    )
+    _DEPTH = flags.DEFINE_string("depth", None, "depth PNG (uint16 millimetres)")
+    _MASK = flags.DEFINE_string("mask", None, "mask PNG (object = non-zero, or == --mask_id)")
+    _MASK_ID = flags.DEFINE_integer("mask_id", None, "instance id of the object in --mask")
+    _COLOR = flags.DEFINE_string("color", None, "colour image (for RGB-D models and the picture)")
+    _K = flags.DEFINE_string("intrinsics", None, "fx,fy,cx,cy or camera25 / real275")
+    _OUT = flags.DEFINE_string("out", None, "write a picture (PNG) here")
+    _SEED = flags.DEFINE_integer("seed", 0, "seed of the point sampling")
+    flags.mark_flags_as_required(["workdir", "category"])
+    _FLAGS_DEFINED = True
 
 
 def main(argv):
@@ -63,6 +77,7 @@ def main(argv):
 
 def run() -> None:
     """Entry point of `compose-predict` (and `bin/predict`)."""
+    _define_flags()
     app.run(lambda argv: sys.exit(main(argv)))
 
 
