@@ -100,7 +100,17 @@ class Checkpointer:
             enable_async_checkpointing=asynchronous,
             create=True,
         )
-        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+        # Handlers for every item (not just their names): reading a step's metadata then knows
+        # how to read each item, instead of logging "Item ... could not be restored" per item.
+        handlers = {
+            "state": ocp.StandardCheckpointHandler(),
+            "data": ocp.JsonCheckpointHandler(),
+            "config": ocp.JsonCheckpointHandler(),
+        }
+        assert tuple(handlers) == _ITEMS
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=options, item_handlers=handlers
+        )
         self.restored_step: int | None = None
 
     def latest_step(self) -> int | None:

@@ -231,3 +231,16 @@ def test_read_config_falls_back_past_a_corrupt_config_item(tmp_path):
         assert ckpt.read_config() == {"c": 2}
         with pytest.raises(CorruptCheckpointError, match="config"):
             ckpt.read_config(4)
+
+
+def test_reading_a_step_logs_no_orbax_item_warnings(tmp_path, caplog):
+    # Orbax warned 'Item "state" was found in the checkpoint, but could not be restored' once per
+    # item on every metadata read when the manager knew only the item names
+    with Checkpointer(str(tmp_path), save_every=1) as ckpt:
+        ckpt.save(1, _state(1), data_state={"index": 1}, config={"c": 1})
+    with caplog.at_level(logging.WARNING):
+        with Checkpointer(str(tmp_path), save_every=1) as ckpt:
+            assert ckpt.read_config() == {"c": 1}
+            _, data, _ = ckpt.restore(_state(0))
+    assert data == {"index": 1}
+    assert "could not be restored" not in caplog.text, caplog.text
