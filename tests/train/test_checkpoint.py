@@ -90,8 +90,19 @@ def test_kill_9_mid_save_leaves_a_restorable_checkpoint(tmp_path):
             "a": jnp.zeros((1024, 1024), jnp.float32),
             "b": jnp.zeros((3000, 1024), jnp.int32),
         }
-        for step in ckpt.all_steps():  # every committed step restores whole and untorn
-            tree, data, config = ckpt.restore(target, step=step)
+        # the newest committed step restores whole and untorn
+        tree, data, config = ckpt.restore(target, step=latest)
+        assert np.all(np.asarray(tree["a"]) == latest) and np.all(np.asarray(tree["b"]) == latest)
+        assert data == {"index": latest} and config == {"step": latest}
+        for step in ckpt.all_steps()[:-1]:
+            # an older step restores whole too, unless the kill landed while Orbax was deleting it
+            # (keep=3: its folder is removed file by file, not atomically); then it is reported
+            # as corrupt, never restored torn
+            try:
+                tree, data, config = ckpt.restore(target, step=step)
+            except CorruptCheckpointError as err:
+                assert f"checkpoint step {step}" in str(err)
+                continue
             assert np.all(np.asarray(tree["a"]) == step) and np.all(np.asarray(tree["b"]) == step)
             assert data == {"index": step} and config == {"step": step}
         torn = [p for p in os.listdir(tmp_path) if "tmp" in p]  # the save the kill interrupted
