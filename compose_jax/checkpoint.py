@@ -61,7 +61,6 @@ def checkpoint_dir(workdir: str) -> str:
 
 log = logging.getLogger("compose_jax.checkpoint")
 
-_ITEMS = ("state", "data", "config")
 _MARKER = "CHECKSUMS_SINCE"  # first step saved with checksums (steps from it on must have them)
 
 
@@ -107,7 +106,6 @@ class Checkpointer:
             "data": ocp.JsonCheckpointHandler(),
             "config": ocp.JsonCheckpointHandler(),
         }
-        assert tuple(handlers) == _ITEMS
         self._manager = ocp.CheckpointManager(
             self.directory, options=options, item_handlers=handlers
         )

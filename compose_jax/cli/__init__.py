@@ -8,6 +8,10 @@
 
 `bin/ablate` and `bin/bench` stay scripts of the checkout (they drive `configs/` and
 `benchmarks/`).
+
+Each command defines its absl flags in a cached `_define_flags()` that its `run()` calls, not at
+import, so these modules can be imported together in one process (a notebook, a test) without
+colliding on the flag names they share (--config, --workdir, --out).
 """
 
 from __future__ import annotations

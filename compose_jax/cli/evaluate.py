@@ -6,6 +6,7 @@ bin/evaluate --workdir runs/demo [--config configs/default.py] [--checkpoint STE
              [--num_frames 100] [--occlusion 0.25] [--out_dir DIR] [--speed]
 """
 
+import functools
 import logging
 import sys
 
@@ -14,17 +15,12 @@ from ml_collections import config_flags
 
 from compose_jax.cli import use_compile_cache
 
-_FLAGS_DEFINED = False
 
-
+@functools.cache
 def _define_flags() -> None:
-    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
-    the import, so several cli modules can be imported in one process (a notebook, a test)
-    without colliding on the names they share (--config, --workdir, --out)."""
-    global _FLAGS_DEFINED, _RESULTS, _CONFIG, _WORKDIR, _STEP, _OUT, _FRAMES, _OCC, _BATCH
+    """This command's flags, defined on first call (see `compose_jax.cli`)."""
+    global _RESULTS, _CONFIG, _WORKDIR, _STEP, _OUT, _FRAMES, _OCC, _BATCH
     global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT
-    if _FLAGS_DEFINED:
-        return
     _RESULTS = flags.DEFINE_string("results", None, "folder of per-image result pickles (*.pkl)")
     _CONFIG = config_flags.DEFINE_config_file(
         "config", None, "run config whose data section picks the test set"
@@ -52,7 +48,6 @@ def _define_flags() -> None:
     )
     _JSON = flags.DEFINE_string("json", None, "--results: write the metrics as JSON here")
     _PLOT = flags.DEFINE_string("plot", None, "--results: write AP-versus-threshold curves here")
-    _FLAGS_DEFINED = True
 
 
 def main(argv):

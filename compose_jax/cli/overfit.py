@@ -9,6 +9,7 @@ compose_jax/diagnose.py) and OUT/overfit.png, and prints one line per logged ste
 The network passes when every instance ends under 5 degrees.
 """
 
+import functools
 import logging
 import os
 import sys
@@ -18,16 +19,11 @@ from ml_collections import config_flags
 
 from compose_jax.cli import use_compile_cache
 
-_FLAGS_DEFINED = False
 
-
+@functools.cache
 def _define_flags() -> None:
-    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
-    the import, so several cli modules can be imported in one process (a notebook, a test)
-    without colliding on the names they share (--config, --workdir, --out)."""
-    global _FLAGS_DEFINED, _CONFIG, _OUT, _STEPS, _LOG, _CATS, _PER, _SEED
-    if _FLAGS_DEFINED:
-        return
+    """This command's flags, defined on first call (see `compose_jax.cli`)."""
+    global _CONFIG, _OUT, _STEPS, _LOG, _CATS, _PER, _SEED
     _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (file.py[:variant]).")
     _OUT = flags.DEFINE_string("out", None, "Output folder.")
     _STEPS = flags.DEFINE_integer("steps", 300, "Training steps on the fixed batch.")
@@ -36,7 +32,6 @@ def _define_flags() -> None:
     _PER = flags.DEFINE_integer("per_category", 2, "Instances (views) per category.")
     _SEED = flags.DEFINE_integer("data_seed", 0, "Procedural seed of the fixed batch.")
     flags.mark_flags_as_required(["config", "out"])
-    _FLAGS_DEFINED = True
 
 
 def main(argv):

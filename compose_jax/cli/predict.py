@@ -10,6 +10,7 @@ for bad input (unknown category, unreadable / too small / non-finite cloud, coor
 not finite (the JSON is still printed, with null for those numbers).
 """
 
+import functools
 import json
 import logging
 import sys
@@ -18,17 +19,12 @@ from absl import app, flags
 
 from compose_jax.cli import use_compile_cache
 
-_FLAGS_DEFINED = False
 
-
+@functools.cache
 def _define_flags() -> None:
-    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
-    the import, so several cli modules can be imported in one process (a notebook, a test)
-    without colliding on the names they share (--config, --workdir, --out)."""
-    global _FLAGS_DEFINED, _WORKDIR, _STEP, _CATEGORY, _POINTS, _DEPTH, _MASK, _MASK_ID, _COLOR, _K
+    """This command's flags, defined on first call (see `compose_jax.cli`)."""
+    global _WORKDIR, _STEP, _CATEGORY, _POINTS, _DEPTH, _MASK, _MASK_ID, _COLOR, _K
     global _OUT, _SEED
-    if _FLAGS_DEFINED:
-        return
     _WORKDIR = flags.DEFINE_string("workdir", None, "training folder with checkpoints/")
     _STEP = flags.DEFINE_integer("checkpoint", None, "checkpoint step (default: newest)")
     _CATEGORY = flags.DEFINE_string("category", None, "category name, e.g. mug")
@@ -43,7 +39,6 @@ def _define_flags() -> None:
     _OUT = flags.DEFINE_string("out", None, "write a picture (PNG) here")
     _SEED = flags.DEFINE_integer("seed", 0, "seed of the point sampling")
     flags.mark_flags_as_required(["workdir", "category"])
-    _FLAGS_DEFINED = True
 
 
 def main(argv):

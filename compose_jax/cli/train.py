@@ -5,6 +5,7 @@ save a checkpoint and exit cleanly. Several hosts: run the same command on each 
 --coordinator_address=HOST0:PORT --num_processes=N --process_id=I (or in a SLURM / MPI job).
 """
 
+import functools
 import logging
 import os
 import re
@@ -15,23 +16,17 @@ from ml_collections import config_flags
 
 from compose_jax.cli import use_compile_cache
 
-_FLAGS_DEFINED = False
 
-
+@functools.cache
 def _define_flags() -> None:
-    """Define this command's flags on absl's global FLAGS, once. `run()` calls it rather than
-    the import, so several cli modules can be imported in one process (a notebook, a test)
-    without colliding on the names they share (--config, --workdir, --out)."""
-    global _FLAGS_DEFINED, _CONFIG, _WORKDIR, _COORD, _NPROC, _PID
-    if _FLAGS_DEFINED:
-        return
+    """This command's flags, defined on first call (see `compose_jax.cli`)."""
+    global _CONFIG, _WORKDIR, _COORD, _NPROC, _PID
     _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (file.py[:variant]).")
     _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints, metrics and plots.")
     _COORD = flags.DEFINE_string("coordinator_address", "", "Multi-host: HOST:PORT of process 0.")
     _NPROC = flags.DEFINE_integer("num_processes", 0, "Multi-host: number of processes.")
     _PID = flags.DEFINE_integer("process_id", -1, "Multi-host: index of this process.")
     flags.mark_flags_as_required(["config", "workdir"])
-    _FLAGS_DEFINED = True
 
 
 def _fail(message: str) -> None:
