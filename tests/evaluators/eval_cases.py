@@ -1,5 +1,7 @@
 """Hand-built NOCS result dicts for the evaluator tests."""
 
+from fractions import Fraction
+
 import numpy as np
 
 NOCS = {"bottle": 1, "bowl": 2, "camera": 3, "can": 4, "laptop": 5, "mug": 6}
@@ -37,6 +39,31 @@ def image(gts=(), preds=()):
         "pred_scores": np.array([p[3] for p in preds], np.float32),
         "pred_bboxes": np.tile([[10, 10, 50, 50]], (len(preds), 1)),
     }
+
+
+# Singular values 1 + d, 1, 1 - d (d = 2^-20 ~ 1e-6, a float32 SVD's orthonormality): for an
+# exact copy of R @ SPREAD the exact cosine (tr(R1 R2^T) - 1) / 2 of the evaluators is ~ 1 + 2 d^2,
+# an overshoot of some 8,000 float64 ulps of 1, where a float64 rounding of a rotation gives a
+# few ulps that a CPU's det / cbrt / matmul kernels may or may not keep.
+SPREAD = np.diag([1 + 2.0**-20, 1.0, 1 - 2.0**-20])
+MIN_OVERSHOOT = Fraction(1, 10**13)  # ~450 ulps of 1: beyond any IEEE-754 det, cbrt and product
+
+
+def exact_copy_overshoot(rt_a):
+    """A lower bound, in exact rational arithmetic, of cos - 1 for an exact copy of `rt_a`.
+
+    The published evaluators use R = RT[:3, :3] / cbrt(det) and cos = (tr(R1 R2^T) - 1) / 2. For
+    R2 = R1, with t = tr(R R^T) and rho = t^3 / (27 det^2) >= 1 (AM-GM on the squared singular
+    values), the exact cosine is (3 rho^(1/3) - 1) / 2, and rho^(1/3) - 1 >= (rho - 1) / (3 rho).
+    """
+    m = [[Fraction(float(x)) for x in row] for row in np.asarray(rt_a)[:3, :3]]
+    t = sum(x * x for row in m for x in row)
+    det = sum(
+        m[0][i] * (m[1][(i + 1) % 3] * m[2][(i + 2) % 3] - m[1][(i + 2) % 3] * m[2][(i + 1) % 3])
+        for i in range(3)
+    )
+    rho = t**3 / (27 * det * det)
+    return (rho - 1) / (2 * rho)
 
 
 BOX = (0.1, 0.3, 0.2)  # non-cubic extents: a 90° spin about y changes the box (x <-> z)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from eval_cases import rot_y, rt
+from eval_cases import MIN_OVERSHOOT, SPREAD, exact_copy_overshoot, rot_y, rt
 
 from compose_jax.evaluators import iou_matches, iou_matrix, pose_errors, pose_matches, voc_ap_rows
 
@@ -130,17 +130,13 @@ def test_pose_errors_symmetric_and_general():
 
 
 def test_unclipped_exact_copy_can_be_nan():
-    # Find a rotation whose exact copy rounds (tr(R R^T) - 1) / 2 above 1: NOCS 2019 ("none")
-    # then gives NaN, the clipped presets 0°.
-    rng = np.random.default_rng(0)
-    for _ in range(2000):
-        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-        q *= np.sign(np.linalg.det(q))
-        r = rt((0, 0, 1), q)
-        if (np.trace(q @ q.T) - 1) / 2 > 1:
-            break
-    else:
-        pytest.skip("no rotation with a rounding-up trace found")
+    # An exact copy whose (tr(R R^T) - 1) / 2 exceeds 1 by construction (exact arithmetic, with a
+    # margin no CPU's rounding can undo): NOCS 2019 ("none") gives NaN, the clipped presets 0°.
+    # (Searching for a float64 rotation whose trace happens to round above 3 found one on one
+    # CPU, but after det / cbrt the evaluator's cosine is such a CPU's last bits.)
+    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))
+    r = rt((0, 0, 1), q * np.sign(np.linalg.det(q)) @ SPREAD)
+    assert exact_copy_overshoot(r) > MIN_OVERSHOOT
     none = pose_errors(r[None], r[None], np.array([False]), arccos_clip="none")
     clipped = pose_errors(r[None], r[None], np.array([False]), arccos_clip="general")
     assert np.isnan(none[0, 0, 0]) and clipped[0, 0, 0] == 0.0

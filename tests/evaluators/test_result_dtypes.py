@@ -7,13 +7,36 @@ rules. Casting it to float64 changes results: a float32 rotation is orthonormal 
 1e-7, and for an exact copy (tr(R1 R2^T) - 1) / 2 is then >= 1 in exact arithmetic (the sum of
 the squared singular values is at least 3 det^(2/3)), by some 1e-15: float32 rounds that away and
 gives cos = 1.0, 0°, float64 keeps it, cos > 1, NaN with the unclipped NOCS 2019 arccos.
+
+Which way the last bits round depends on the CPU (`det` and the 3x3 product go through LAPACK /
+BLAS kernels, `cbrt` through a SIMD path chosen per CPU): for the nearest float32 copy of a
+rotation the exact overshoot is some 5e-16, about two ulps of 1, and float64 gave exactly 1.0 on
+an AMD EPYC without AVX-512. So the case is constructed, not found: the float32 rotation here is
+orthonormal to 1e-6 (as a float32 SVD's output is), its exact overshoot is verified with rational
+arithmetic to exceed 1e-13 (some 450 ulps of 1, far beyond the few ulps that any IEEE-754 det,
+cbrt and product can be off by), so float64 overshoots on every machine; that float32 rounds it
+to exactly 1.0 is a last-bit outcome, so the rotation is the first of a fixed list for which this
+machine's float32 does (60 of the 64 on the project's CPU).
 """
 
+import functools
 import pickle
 
 import numpy as np
 import pytest
-from eval_cases import BOX, NOCS, image, random_scene, rot_x, rot_y, rt, with_dtypes
+from eval_cases import (
+    BOX,
+    MIN_OVERSHOOT,
+    NOCS,
+    SPREAD,
+    exact_copy_overshoot,
+    image,
+    random_scene,
+    rot_x,
+    rot_y,
+    rt,
+    with_dtypes,
+)
 from nocs_reference import _err, _sym_iou, reference_aps
 
 from compose_jax.evaluators import (
@@ -27,7 +50,6 @@ from compose_jax.evaluators import (
 )
 
 CAMERA = NOCS["camera"] - 1
-Q = rot_y(40) @ rot_x(30)  # any rotation will do: ~90% of float32 rotations behave like this one
 
 
 def _cos(rt_a, rt_b):
@@ -35,6 +57,20 @@ def _cos(rt_a, rt_b):
     r1 = rt_a[:3, :3] / np.cbrt(np.linalg.det(rt_a[:3, :3]))
     r2 = rt_b[:3, :3] / np.cbrt(np.linalg.det(rt_b[:3, :3]))
     return (np.trace(r1 @ r2.transpose()) - 1) / 2
+
+
+@functools.cache
+def _overshooting_rotation():
+    """(Q, float32 GT RT): float64 provably overshoots, this machine's float32 gives cos = 1."""
+    for k in range(64):
+        q = rot_y(40 + 7 * k) @ rot_x(30 + 11 * k)
+        a = rt((0, 0, 1), q @ SPREAD).astype(np.float32)
+        a64 = a.astype(np.float64)
+        assert exact_copy_overshoot(a) > MIN_OVERSHOOT  # by construction, on any machine
+        assert _cos(a64, a64.copy()) > 1.0  # hence in float64 (error bound some 1e-14)
+        if _cos(a, a.copy()) == np.float32(1.0):
+            return q @ SPREAD, a
+    pytest.skip("no rotation of the list rounds to cos = 1.0 in this machine's float32")
 
 
 def _dump(path, result):
@@ -45,8 +81,8 @@ def _dump(path, result):
 
 
 def _exact_copy_image():
-    # camera GT at Q, 1 m in front; the prediction is the same float32 RT.
-    a = rt((0, 0, 1), Q).astype(np.float32)
+    # camera GT 1 m in front; the prediction is the same float32 RT.
+    a = _overshooting_rotation()[1]
     return with_dtypes(image([("camera", a, BOX, 1)], [("camera", a.copy(), BOX, 0.9)]))
 
 
@@ -78,9 +114,10 @@ def _two_cameras():
     Float64 without clip: p1-A is NaN, argsort puts it last, p1 takes B (1°, 1.5 cm) and p2 then
     takes A (0.5°, 1 cm): two TPs -> AP = 1.
     """
-    a = rt((0, 0, 1), Q).astype(np.float32).astype(np.float64)  # float32-exact values
-    b = rt((0.015, 0, 1), Q @ rot_x(1.0))
-    p2 = rt((-0.01, 0, 1), Q @ rot_x(0.5))
+    q, a32 = _overshooting_rotation()
+    a = a32.astype(np.float64)  # float32-exact values
+    b = rt((0.015, 0, 1), q @ rot_x(1.0))
+    p2 = rt((-0.01, 0, 1), q @ rot_x(0.5))
     return image([("camera", a, BOX, 1), ("camera", b, BOX, 1)],
                  [("camera", a, BOX, 0.9), ("camera", p2, BOX, 0.8)])  # fmt: skip
 
