@@ -27,7 +27,13 @@ from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.label_check import check_class_ids, check_labels
 from compose_jax.data.model_check import check_model_points, mug_shift_x
 from compose_jax.data.safe_pickle import require_keys, safe_load
-from compose_jax.data.sample import backproject, extract_instance, frame_samples
+from compose_jax.data.sample import (
+    INPUT_CLOUDS,
+    backproject,
+    extract_instance,
+    frame_samples,
+    point_set_surface,
+)
 
 LOG = logging.getLogger(__name__)
 LABEL_KEYS = ("class_ids", "bboxes", "rotations", "translations", "instance_ids", "model_list")
@@ -105,8 +111,17 @@ class NocsDataset:
     on_error: str | None = None
     image_size: tuple = NOCS_IMAGE_SIZE
     fill_holes: bool = False
+    input_cloud: str = "partial"
 
     def __post_init__(self):
+        if self.input_cloud not in INPUT_CLOUDS:
+            raise ValueError(
+                f"input_cloud: expected one of {INPUT_CLOUDS}, got {self.input_cloud!r}"
+            )
+        if self.input_cloud == "complete" and self.with_rgb:
+            raise ValueError(
+                "input_cloud='complete' (the oracle) is depth-only: with_rgb must be False"
+            )
         if self.source not in ("camera", "real"):
             raise ValueError(f"source: expected 'camera' or 'real', got {self.source!r}")
         for name, val, ok in (
@@ -235,7 +250,7 @@ class NocsDataset:
                 model = self._model(labels["model_list"][j], category, ext["points"], rot, trans,
                                     np.linalg.norm(size), source)  # fmt: skip
                 return dict(category=category, rotation=rot, translation=trans, size=size,
-                            model_points=model,
+                            model_points=model, surface=point_set_surface(model),
                             handle_visible=bool(hv[j]) if category == MUG_ID else True)  # fmt: skip
 
             return make
@@ -243,7 +258,8 @@ class NocsDataset:
         instances = [(inst_id, labels_of(j)) for j, inst_id in enumerate(labels["instance_ids"])]
         return frame_samples(fr["depth"], fr["mask"], self.k, instances, rng,
                              occlusion=self.occlusion, num_points=self.num_points,
-                             crop_size=self.crop_size, color=fr["color"], augment=augment)  # fmt: skip
+                             crop_size=self.crop_size, augment=augment, input_cloud=self.input_cloud,
+                             color=None if self.input_cloud == "complete" else fr["color"])  # fmt: skip
 
     def detections(self, index):
         """Test-time instance masks of frame ``index`` as an AG-Pose-format result dict.
@@ -309,6 +325,11 @@ class NocsDataset:
         """Test inputs from ``detections``: (a list with, per detection, a dict of points,
         category, bbox, score [, rgb, choose] or None when skipped (<= 16 valid pixels), the
         result dict). ``frame``: the ``read_frame(index)`` dict when the caller has it."""
+        if self.input_cloud == "complete":
+            raise ValueError(
+                "input_cloud='complete': detections have no ground-truth pose to place the "
+                "complete cloud; evaluate the oracle on GT-mask frames (procedural data)"
+            )
         fr = self.read_frame(index) if frame is None else frame
         result = self.detections(index)
         rng = np.random.default_rng([int(self.seed), 4, int(index), int(epoch)])

@@ -15,7 +15,7 @@ import numpy as np
 
 from compose_jax.data._constants import SPLITS, resolve_intrinsics
 from compose_jax.data.depth_fill import fill_depth_holes
-from compose_jax.data.sample import frame_samples
+from compose_jax.data.sample import INPUT_CLOUDS, frame_samples, mesh_surface
 from compose_jax.data.scenes import cached_shape, make_scene
 from compose_jax.data.shapes import sample_model_points
 
@@ -53,6 +53,8 @@ class ProceduralDataset:
       augment: training augmentation (defaults to split == "train").
       occlusion: OccAug fraction (0 = off; the paper's test setting is 0.25).
       fill_holes: fill missing depth before masking (``depth_fill``), as for NOCS frames.
+      input_cloud: "partial" (observed points) or "complete" (the oracle: points drawn from the
+        shape's mesh and posed in the camera frame, ``sample.frame_samples``; depth-only).
     """
 
     split: str = "train"
@@ -71,9 +73,18 @@ class ProceduralDataset:
     occlusion: float = 0.0
     depth_noise: bool = True
     fill_holes: bool = False
+    input_cloud: str = "partial"
 
     def __post_init__(self):
         split_id_of(self.split)
+        if self.input_cloud not in INPUT_CLOUDS:
+            raise ValueError(
+                f"input_cloud: expected one of {INPUT_CLOUDS}, got {self.input_cloud!r}"
+            )
+        if self.input_cloud == "complete" and self.with_rgb:
+            raise ValueError(
+                "input_cloud='complete' (the oracle) is depth-only: with_rgb must be False"
+            )
         if self.num_frames is not None and self.num_frames <= 0:
             raise ValueError(f"num_frames: expected > 0 or None, got {self.num_frames}")
         if len(self.image_size) != 2 or min(self.image_size) < 16:
@@ -131,7 +142,9 @@ class ProceduralDataset:
                 )
                 return dict(category=inst.category, rotation=inst.rotation,
                             translation=inst.translation, size=inst.size, model_points=model,
-                            handle_visible=inst.handle_visible)  # fmt: skip
+                            handle_visible=inst.handle_visible,
+                            surface=mesh_surface(cached_shape(inst.category,
+                                                              inst.shape.instance_id).mesh))  # fmt: skip
 
             return make
 
@@ -139,4 +152,5 @@ class ProceduralDataset:
         return frame_samples(depth, frame.mask, frame.intrinsics, instances, rng,
                              occlusion=self.occlusion, num_points=self.num_points,
                              crop_size=self.crop_size,
-                             color=frame.color if self.with_rgb else None, augment=augment)  # fmt: skip
+                             color=frame.color if self.with_rgb else None, augment=augment,
+                             input_cloud=self.input_cloud)  # fmt: skip

@@ -4,6 +4,15 @@ Follows the peers' recipe (docs/architecture.md §3, §9): square crop window fr
 valid pixels = instance mask ∧ depth > 0 inside the window, ``num_points`` pixels drawn (with
 replacement when fewer), back-projected to metric camera points; instances with
 ``MIN_VALID_PIXELS`` or fewer valid pixels are skipped.
+
+The complete-input oracle (``input_cloud="complete"``, ComPose §1 / Fig. 2: AG-Pose fed the
+ground-truth complete cloud) replaces the partial cloud of every kept instance by ``num_points``
+points drawn afresh from the object's complete surface and posed in the camera frame,
+``scale · R S + t`` (the pose of ``model_obs``, but an independent draw: ``model_obs`` stays the
+L_com target). The instance is still extracted first, so the same instances are kept and skipped
+as for the partial cloud, and the draw uses a child generator of the frame's (``rng.spawn``), so
+every other random choice (points, OccAug, augmentation) is the same as the partial run's. The
+oracle is depth-only: invisible points have no pixel, so no RGB-D ``choose`` index exists.
 """
 
 import numpy as np
@@ -11,6 +20,8 @@ from PIL import Image
 
 from compose_jax.data._constants import IMAGENET_MEAN, IMAGENET_STD, MIN_VALID_PIXELS
 from compose_jax.data.augment import augment_sample, occlude_mask
+
+INPUT_CLOUDS = ("partial", "complete")  # the network's input: observed points, or the oracle's
 
 
 def mask_bbox(mask):
@@ -143,6 +154,50 @@ def make_sample(extracted, *, category, rotation, translation, size, model_point
     return sample
 
 
+def mesh_surface(mesh):
+    """A surface sampler of a canonical trimesh: ``(rng, n) -> (n, 3)`` float64 points drawn
+    area-uniformly (``trimesh.sample.sample_surface``) with a seed taken from ``rng``."""
+    import trimesh
+
+    def draw(rng, num_points):
+        pts, _ = trimesh.sample.sample_surface(mesh, num_points, seed=int(rng.integers(2**31)))
+        return np.asarray(pts, np.float64)
+
+    return draw
+
+
+def point_set_surface(points):
+    """A surface sampler of an object given only as canonical points (the NOCS-layout model
+    pickles): ``(rng, n) -> (n, 3)`` float64, ``n`` of the points drawn at random (with
+    replacement only when fewer than ``n``)."""
+    points = np.asarray(points, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"points: expected (P, 3) with P > 0, got shape {points.shape}")
+
+    def draw(rng, num_points):
+        return points[rng.choice(len(points), num_points, replace=len(points) < num_points)]
+
+    return draw
+
+
+def complete_cloud(surface, rng, *, num_points, rotation, translation, scale):
+    """The oracle's input: ``num_points`` fresh surface points posed in the camera frame.
+
+    Args:
+      surface: ``(rng, n) -> (n, 3)`` canonical points (unit bbox diagonal), e.g. `mesh_surface`.
+      rng: numpy Generator of the draw.
+      num_points: N.
+      rotation: (3, 3); translation: (3,); scale: () ‖size‖ (the NOCS -> camera scale).
+    Returns:
+      (N, 3) float32 ``scale · R S + t``.
+    """
+    canon = np.asarray(surface(rng, num_points), np.float64)
+    if canon.shape != (num_points, 3):
+        raise ValueError(f"surface: expected ({num_points}, 3) points, got shape {canon.shape}")
+    rot = np.asarray(rotation, np.float64)
+    return (float(scale) * canon @ rot.T + np.asarray(translation, np.float64)).astype(np.float32)
+
+
 def extract_instance(
     depth, inst_mask, intrinsics, rng, *, occlusion, num_points, crop_size=None, color=None
 ):
@@ -176,6 +231,7 @@ def frame_samples(
     crop_size,
     color,
     augment,
+    input_cloud="partial",
 ):
     """The per-instance step every reader shares: extract each instance's points (OccAug first),
     count the ones with too few valid pixels, build the sample, augment it.
@@ -185,15 +241,27 @@ def frame_samples(
         or a (3, 3) matrix; color: (H, W, 3) uint8 or None.
       instances: iterable of ``(mask_id, labels)`` where ``labels(extracted)`` returns the
         `make_sample` keyword arguments (category, rotation, translation, size, model_points,
-        handle_visible); it is called only for instances that are kept, so object models are
+        handle_visible) and, for the oracle, ``surface`` (a `mesh_surface` / `point_set_surface`
+        sampler); it is called only for instances that are kept, so object models are
         loaded only when needed, and it may look at the extracted points (NOCS's mug shift).
       rng: the frame's generator, consumed in instance order (extraction, then augmentation).
       augment: apply `augment_sample` to every kept sample.
+      input_cloud: "partial" (the observed points) or "complete" (the oracle: `complete_cloud`
+        replaces them before augmentation; depth-only, ``color`` must be None).
 
     Returns:
       (samples, skipped): the sample dicts and the number of instances skipped (<= 16 valid
       pixels after masking and occlusion).
     """
+    if input_cloud not in INPUT_CLOUDS:
+        raise ValueError(f"input_cloud: expected one of {INPUT_CLOUDS}, got {input_cloud!r}")
+    oracle = input_cloud == "complete"
+    if oracle and color is not None:
+        raise ValueError(
+            "input_cloud='complete' is depth-only: the complete cloud's hidden points have no "
+            "pixel, so RGB-D `choose` indices cannot exist (pass color=None)"
+        )
+    oracle_rng = rng.spawn(1)[0] if oracle else None  # leaves `rng`'s own sequence unchanged
     samples, skipped = [], 0
     for mask_id, labels in instances:
         ext = extract_instance(
@@ -209,6 +277,18 @@ def frame_samples(
         if ext is None:
             skipped += 1
             continue
-        sample = make_sample(ext, **labels(ext))
+        kwargs = dict(labels(ext))
+        surface = kwargs.pop("surface", None)
+        sample = make_sample(ext, **kwargs)
+        if oracle:
+            if surface is None:
+                raise ValueError(
+                    "input_cloud='complete': this reader gives no object surface (labels() "
+                    "returned no 'surface'); the oracle needs the procedural or NOCS-layout data"
+                )
+            sample["points"] = complete_cloud(
+                surface, oracle_rng, num_points=len(ext["points"]), rotation=sample["rotation"],
+                translation=sample["translation"], scale=sample["scale"],
+            )  # fmt: skip
         samples.append(augment_sample(sample, rng) if augment else sample)
     return samples, skipped

@@ -24,6 +24,7 @@ import ml_collections
 
 from compose_jax.conventions import NOCS_SYMMETRIC_IDS
 from compose_jax.data.mixture import split_batch
+from compose_jax.data.sample import INPUT_CLOUDS
 from compose_jax.models import (
     ABLATIONS,
     ComPoseConfig,
@@ -148,6 +149,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.val_split = "val"
     c.data.val_frames = 16  # procedural validation frames (fixed, same at every validation)
     c.data.symmetric_categories = NOCS_SYMMETRIC_IDS  # bottle, bowl, can (HouseCat6D overrides)
+    # the network's input cloud: "partial" (observed) or "complete" (the oracle of ComPose Fig. 2:
+    # points drawn from the object's complete surface, posed in the camera frame; depth-only;
+    # procedural and NOCS-layout data; docs/compare.md)
+    c.data.input_cloud = "partial"
 
     c.optim = ml_collections.ConfigDict()
     c.optim.learning_rate = 1e-3  # paper: Adam, 1e-3, cosine annealing
@@ -287,6 +292,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"got {d.dataset!r}"
         )
     validate_data_sources(d)
+    validate_input_cloud(config)
     validate_optim(config)
     validate_loss(config)
     for name, low in (
@@ -362,6 +368,30 @@ def validate_data_sources(d: ml_collections.ConfigDict) -> None:
     fill = d.get("fill_holes", "off")
     if not isinstance(fill, bool) and fill not in FILL_HOLES:
         raise ConfigError(f"config.data.fill_holes must be one of {FILL_HOLES}, got {fill!r}")
+
+
+def validate_input_cloud(config: ml_collections.ConfigDict) -> None:
+    """`data.input_cloud`: "partial" or "complete"; the oracle ("complete") is depth-only and
+    needs object surfaces (procedural or NOCS-layout data). Absent (older configs): "partial"."""
+    d = config.data
+    cloud = d.get("input_cloud", "partial")
+    if cloud not in INPUT_CLOUDS:
+        raise ConfigError(f"config.data.input_cloud must be one of {INPUT_CLOUDS}, got {cloud!r}")
+    if cloud != "complete":
+        return
+    if config.model.get("use_rgb", False):
+        raise ConfigError(
+            "config.data.input_cloud='complete' (the complete-input oracle) is depth-only: its "
+            "hidden points have no pixel, so no RGB-D `choose` index exists; set "
+            "config.model.use_rgb=False (the `depth` variant)"
+        )
+    used = tuple(d.get("sources", ()) or ()) + (d.dataset,)
+    if "housecat6d" in used:
+        raise ConfigError(
+            "config.data.input_cloud='complete' needs object surfaces: the procedural or "
+            f"NOCS-layout data (camera25, real275), got data.dataset={d.dataset!r}, "
+            f"data.sources={tuple(d.get('sources', ()) or ())}"
+        )
 
 
 def validate_loss(config: ml_collections.ConfigDict) -> None:

@@ -84,6 +84,8 @@ def make_dataset(data: ml_collections.ConfigDict, model: ComPoseConfig, split: s
         seed=seed,
         fill_holes=fill,
     )
+    if source in ("procedural", *_NOCS_SOURCES):  # the readers with object surfaces
+        common["input_cloud"] = data.get("input_cloud", "partial")
     if source == "procedural":
         kwargs = dict(
             num_frames=None if split == "train" else data.val_frames,
