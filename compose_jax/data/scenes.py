@@ -166,15 +166,20 @@ def _plane_colour_fn(rng, r_cw, cam_pos):
     return colour
 
 
-def _layout(rng, split_id, num_shapes, min_objects, max_objects):
+def _layout(rng, split_id, num_shapes, min_objects, max_objects, shape_source=None):
     """Draw categories, shapes, scales and world poses; returns kept (category, shape, scale,
-    r_wo, t_wo) tuples (objects whose footprint did not fit are dropped)."""
+    r_wo, t_wo) tuples (objects whose footprint did not fit are dropped). ``shape_source``
+    (``rng, n -> [Shape]``, e.g. ``meshes.MeshSource``) replaces the procedural families."""
     n = int(rng.integers(min_objects, max_objects + 1))
-    cats = rng.integers(0, len(CATEGORIES), n)
-    shapes = [
-        cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))))
-        for c in cats
-    ]
+    if shape_source is None:
+        cats = rng.integers(0, len(CATEGORIES), n)
+        shapes = [
+            cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))))
+            for c in cats
+        ]
+    else:
+        shapes = list(shape_source(rng, n))
+        cats = [s.category for s in shapes]
     scales = [float(rng.uniform(*SCALE_RANGE[c])) for c in cats]
     spots = _place(rng, shapes, scales)
     out = []
@@ -199,6 +204,7 @@ def make_scene(
     depth_noise=True,
     handle_min_pixels=4,
     with_color=True,
+    shape_source=None,
 ):
     """Draw and render one procedural frame.
 
@@ -210,6 +216,8 @@ def make_scene(
       image_size: (H, W).
       with_color: render the colour image (``Frame.color`` is None otherwise; the random draws
         are the same either way, so depth, masks and poses do not depend on it).
+      shape_source: None (the procedural families of ``shapes``) or a callable
+        ``(rng, n) -> [Shape]`` of canonical shapes (``meshes.MeshSource``: user meshes).
     Returns:
       ``Frame``.
     """
@@ -217,7 +225,7 @@ def make_scene(
         raise ValueError(
             f"min_objects/max_objects: expected 1 <= min <= max, got {min_objects}, {max_objects}"
         )
-    layout = _layout(rng, split_id, num_shapes, min_objects, max_objects)
+    layout = _layout(rng, split_id, num_shapes, min_objects, max_objects, shape_source)
     centres = np.array([t for *_, t in layout])
     spread = float(np.max(np.linalg.norm(centres[:, [0, 2]] - centres[:, [0, 2]].mean(0), axis=1)))
     r_cw, cam_pos = _camera(rng, centres.mean(0), spread)
