@@ -349,9 +349,10 @@ def safe_load(path, *, max_bytes=None):
     """Load a pickle file under the rules above (see ``safe_loads`` for ``max_bytes``).
 
     Raises:
-      FileNotFoundError naming the path when it does not exist; UnsafePickleError when the
-      pickle references a disallowed global / dtype / call or exceeds its allocation budget;
-      ValueError naming the path when the file is not a valid pickle.
+      FileNotFoundError: naming the path, when it does not exist.
+      UnsafePickleError: when the pickle references a disallowed global / dtype / call or
+        exceeds its allocation budget.
+      ValueError: naming the path, when the file is not a valid pickle.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):

@@ -206,9 +206,11 @@ def extract_instance(
     Every dataset (procedural, NOCS, HouseCat6D) samples its instances through this, so that
     OccAug is applied the same way, before the points are drawn (the paper's occlusion test).
 
+    The other arguments are those of `extract_points`.
+
     Args:
       occlusion: fraction of the mask removed from a random edge (0 = off), see `occlude_mask`.
-      The other arguments are those of `extract_points`.
+
     Returns:
       What `extract_points` returns (None when too few valid pixels remain).
     """

@@ -20,7 +20,8 @@ def relative_drop(plain: NocsMetrics | Mapping[str, float],
     """Relative drop (percent) of each mean AP: 100 * (plain - occluded) / plain.
 
     Args:
-      plain, occluded: NocsMetrics or {column: mean AP in percent}.
+      plain: NocsMetrics or {column: mean AP in percent}, without occlusion.
+      occluded: the same for the occluded pass.
       columns: which columns; default every column both share.
 
     Returns:

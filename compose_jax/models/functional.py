@@ -61,7 +61,9 @@ def forward(
     """Pure forward pass.
 
     Args:
-      graphdef, params, rest: from ``split_model``.
+      graphdef: from ``split_model``.
+      params: from ``split_model``.
+      rest: from ``split_model`` (BatchNorm statistics).
       batch: dict with ``points`` (B, N, 3) float32 and ``category`` (B,) int32; for RGB-D also
         ``rgb`` (B, S, S, 3) float32 and ``choose`` (B, N) int32, or ``image_features``
         (B, N, C_img) float32.

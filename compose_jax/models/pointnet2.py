@@ -241,7 +241,7 @@ class FeaturePropagation(nnx.Module):
 
 
 class PointNet2MSG(nnx.Module):
-    """The 4-level MSG PointNet++; output (B, N, fp_mlps[-1][-1]) per-point features."""
+    """The 4-level MSG PointNet++; output (B, N, `fp_mlps[-1][-1]`) per-point features."""
 
     def __init__(
         self,
