@@ -18,7 +18,6 @@ import numpy as np
 
 from compose_jax.data._constants import SHAPENET_SYNSETS
 from compose_jax.data.nocs_io import BACKGROUND_ID, encode_coord, encode_depth_3ch, write_png
-from compose_jax.data.procedural import cached_model_points
 from compose_jax.data.sample import mask_bbox
 
 
@@ -145,8 +144,8 @@ def export_nocs(
         frame = dataset.frame(n, with_color=True)
         insts, labels = write_nocs_frame(frame, root, split, scene, index, source=source)
         for i in frame.instances:
-            models[model_id(i.category, i.shape.instance_id)] = cached_model_points(
-                i.category, i.shape.instance_id, dataset.num_model_points
+            models[model_id(i.category, i.shape.instance_id)] = dataset.model_points(
+                i.shape
             ).astype(np.float64)
         rel = f"{split}/{_scene_name(source, scene)}/{index:04d}"
         if with_detections:

@@ -110,6 +110,14 @@ class ProceduralDataset:
             return int(self.num_shapes)
         return 800 if self.split == "train" else 100
 
+    def shape_source(self):
+        """The scenes' shape source: None, the procedural families (``MeshDataset``: meshes)."""
+        return None
+
+    def model_points(self, shape):
+        """(num_model_points, 3) canonical model points of an instance's ``shape``."""
+        return cached_model_points(shape.category, shape.instance_id, self.num_model_points)
+
     def frame(self, index, *, with_color=None):
         """Render frame ``index`` (a ``scenes.Frame``); colour defaults to ``with_rgb``."""
         sid = split_id_of(self.split)
@@ -124,6 +132,7 @@ class ProceduralDataset:
             max_objects=self.max_objects,
             depth_noise=self.depth_noise,
             with_color=self.with_rgb if with_color is None else with_color,
+            shape_source=self.shape_source(),
         )
 
     def load_item(self, index, epoch=0):
@@ -137,14 +146,11 @@ class ProceduralDataset:
 
         def labels_of(inst):
             def make(ext):
-                model = cached_model_points(
-                    inst.category, inst.shape.instance_id, self.num_model_points
-                )
+                model = self.model_points(inst.shape)
                 return dict(category=inst.category, rotation=inst.rotation,
                             translation=inst.translation, size=inst.size, model_points=model,
                             handle_visible=inst.handle_visible,
-                            surface=mesh_surface(cached_shape(inst.category,
-                                                              inst.shape.instance_id).mesh))  # fmt: skip
+                            surface=mesh_surface(inst.shape.mesh))  # fmt: skip
 
             return make
 

@@ -182,7 +182,7 @@ def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int) -> It
 
     name = data_cfg.dataset
     kw = dict(occlusion=float(occlusion), augment=False)
-    if name == "procedural":
+    if name in ("procedural", "meshes"):  # meshes: a mesh folder in the procedural scenes
         ds = make_dataset(data_cfg, model_cfg, "test", int(data_cfg.seed), num_frames=num_frames,
                           **kw)  # fmt: skip
         return procedural_frames(ds, num_frames)
@@ -195,5 +195,5 @@ def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int) -> It
         return housecat_frames(ds, num_frames)
     raise ValueError(
         f"config.data.dataset={data_cfg.dataset!r}: checkpoint evaluation supports procedural, "
-        "camera25, real275 and housecat6d (score other tools' pickles with --results)"
+        "meshes, camera25, real275 and housecat6d (score other tools' pickles with --results)"
     )

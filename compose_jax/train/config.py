@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 # `data.dataset` / `data.sources` names, and the `data.fill_holes` settings
-DATASETS = ("procedural", "camera25", "real275", "housecat6d")
+DATASETS = ("procedural", "camera25", "real275", "housecat6d", "meshes")  # docs/meshes.md
 FILL_HOLES = ("auto", "on", "off")
 
 # Variants understood by every config file, besides the ablation names of the model (ABLATIONS).
@@ -288,8 +288,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     _check_number("data.max_objects", d.max_objects, integer=True, low=1)
     if d.dataset not in DATASETS:
         raise ConfigError(
-            "config.data.dataset must be one of procedural, camera25, real275, housecat6d; "
-            f"got {d.dataset!r}"
+            f"config.data.dataset must be one of {', '.join(DATASETS)}; got {d.dataset!r}"
         )
     validate_data_sources(d)
     validate_input_cloud(config)

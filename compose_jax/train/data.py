@@ -30,7 +30,8 @@ _SOURCE_SEED_STRIDE = 104729  # seed offset of the i-th training source (no clas
 # CAMERA25 (composed depth) and REAL275 frame, in training and at test time, and AG-Pose also on
 # HouseCat6D (provider/housecat6d_dataset.py); SPD (data/pose_dataset.py) does not. The
 # procedural renderer has no peer: off, as before.
-PEER_FILL_HOLES = {"procedural": False, "camera25": True, "real275": True, "housecat6d": True}
+PEER_FILL_HOLES = {"procedural": False, "camera25": True, "real275": True, "housecat6d": True,
+                   "meshes": False}  # fmt: skip
 
 
 def resolve_fill_holes(setting, source: str) -> bool:
@@ -94,6 +95,13 @@ def make_dataset(data: ml_collections.ConfigDict, model: ComPoseConfig, split: s
             **common,
         )
         return ProceduralDataset(**(kwargs | overrides))
+    if source == "meshes":  # user meshes in the procedural scenes, or their shards
+        from compose_jax.data.mesh_dataset import open_mesh_source
+
+        kwargs = dict(num_frames=None if split == "train" else data.val_frames,
+                      intrinsics=data.intrinsics, max_objects=data.max_objects, **common)  # fmt: skip
+        root = (data.get("roots", None) or {}).get("meshes", "")  # no data.root fallback
+        return open_mesh_source(root, **(kwargs | overrides))
     if source in _NOCS_SOURCES:
         from compose_jax.data.nocs import NocsDataset
 
@@ -104,7 +112,7 @@ def make_dataset(data: ml_collections.ConfigDict, model: ComPoseConfig, split: s
 
         return HouseCat6DDataset(**(dict(root=source_root(data, source), **common) | overrides))
     raise ValueError(
-        "config.data.dataset must be one of procedural, camera25, real275, housecat6d; "
+        "config.data.dataset must be one of procedural, camera25, real275, housecat6d, meshes; "
         f"got {source!r}"
     )
 
