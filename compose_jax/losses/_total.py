@@ -37,6 +37,43 @@ class LossWeights(NamedTuple):
 DEFAULT_WEIGHTS = LossWeights()
 
 
+def completion_terms(
+    output: Any,
+    target: jax.Array,
+    *,
+    weights: LossWeights,
+    squared_chamfer: bool,
+    chamfer_factor: float,
+    score_temperature: float,
+) -> dict[str, jax.Array]:
+    """The completion module's own terms (unweighted by ``weights.com`` / ``weights.score``):
+    L_com's three Chamfer terms and their weighted sum ``com``, and the keypoint-score ``score``.
+
+    Shared by ``compose_loss`` and the two-stage pipeline's objective (losses/two_stage.py).
+
+    Args:
+      output: fields c_miss (B, N_miss, 3), p_kpt (B, M, 3), p_com (B, P, 3), scores (B, C),
+        candidates (B, C, 3).
+      target: (B, T, 3) the completion target (M_obs, or the observed points).
+      weights, squared_chamfer, chamfer_factor, score_temperature: as for ``compose_loss``.
+
+    Returns:
+      {com_miss, com_kpt, com_dense, com, score}: each (B,).
+    """
+    w, t = weights, {}
+    with jax.named_scope("com"):
+        for name, pred in (("miss", output.c_miss), ("kpt", output.p_kpt), ("dense", output.p_com)):
+            t[f"com_{name}"] = completion_loss(pred, target, squared=squared_chamfer)
+        t["com"] = chamfer_factor * (
+            w.com_miss * t["com_miss"] + w.com_kpt * t["com_kpt"] + w.com_dense * t["com_dense"]
+        )
+    with jax.named_scope("score"):
+        t["score"] = score_loss(
+            output.scores, output.candidates, target, temperature=score_temperature
+        )
+    return t
+
+
 def compose_loss(
     output: Any,
     batch: Mapping[str, jax.Array],
@@ -77,22 +114,15 @@ def compose_loss(
         )
     target = batch["model_obs"] if completion_target == "model" else batch["points"]
     w = LossWeights(*weights)
-    t = {}
     with jax.named_scope("loss"):
-        with jax.named_scope("com"):
-            for name, pred in (
-                ("miss", output.c_miss),
-                ("kpt", output.p_kpt),
-                ("dense", output.p_com),
-            ):
-                t[f"com_{name}"] = completion_loss(pred, target, squared=squared_chamfer)
-            t["com"] = chamfer_factor * (
-                w.com_miss * t["com_miss"] + w.com_kpt * t["com_kpt"] + w.com_dense * t["com_dense"]
-            )
-        with jax.named_scope("score"):
-            t["score"] = score_loss(
-                output.scores, output.candidates, target, temperature=score_temperature
-            )
+        t = completion_terms(
+            output,
+            target,
+            weights=w,
+            squared_chamfer=squared_chamfer,
+            chamfer_factor=chamfer_factor,
+            score_temperature=score_temperature,
+        )
         with jax.named_scope("corr"):
             o_gt = nocs_targets(
                 output.p_kpt,
