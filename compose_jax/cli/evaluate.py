@@ -1,9 +1,11 @@
 """Score NOCS-format result pickles, or evaluate a trained checkpoint.
 
+```
 bin/evaluate --results DIR [--preset dpdn|nocs2019|spd|housecat6d] [--iou legacy|aabb]
              [--tie_order numpy|stable] [--json FILE] [--plot FILE.png]
 bin/evaluate --workdir runs/demo [--config configs/default.py] [--checkpoint STEP]
              [--num_frames 100] [--occlusion 0.25] [--out_dir DIR] [--speed]
+```
 """
 
 import functools

@@ -1,8 +1,8 @@
 """Pose and size of one object from a trained checkpoint; prints JSON, writes a picture.
 
-bin/predict --workdir runs/demo --category mug --points cloud.ply [--out mug.png]
-bin/predict --workdir runs/demo --category mug --depth d.png --mask m.png [--mask_id 3]
-            --intrinsics 591.0125,590.16775,322.525,244.11084 [--color c.png] [--out mug.png]
+    bin/predict --workdir runs/demo --category mug --points cloud.ply [--out mug.png]
+    bin/predict --workdir runs/demo --category mug --depth d.png --mask m.png [--mask_id 3]
+                --intrinsics 591.0125,590.16775,322.525,244.11084 [--color c.png] [--out mug.png]
 
 Exit status: 0 with the pose as strict JSON on stdout; 2 with a one-line "error: ..." on stderr
 for bad input (unknown category, unreadable / too small / non-finite cloud, coordinates beyond
