@@ -1,11 +1,19 @@
 """The ComPose network in Flax NNX (used through the functional boundary, see ``functional``).
 
 Public API: ``ComPoseConfig`` (+ ``rgbd_config``, ``tiny_config``, ``ablation_config``),
-``ComPose``, ``ComPoseOutput``, ``create_model``, ``split_model``, ``forward``, ``apply``;
+``ComPose``, ``ComPoseOutput``, the AG-Pose baseline (``AgPoseConfig``, ``AgPose``,
+``AgPoseOutput``, ``agpose_tiny_config``, ``load_agpose``; docs/agpose.md), ``create_model``, ``split_model``, ``forward``, ``apply``;
 the building blocks (attention functions, layers, PointNet++, image encoders, ``FrozenParam`` for
 loaded-and-frozen weights) are re-exported for reuse.
 """
 
+from compose_jax.models.agpose import (
+    AgPose,
+    AgPoseConfig,
+    AgPoseOutput,
+    agpose_tiny_config,
+    load_agpose,
+)
 from compose_jax.models.attention import multi_head_attention, scaled_dot_product_attention
 from compose_jax.models.completion import Completion, KeypointCompletion
 from compose_jax.models.compose import ComPose, ComPoseOutput, NocsHead
@@ -47,6 +55,9 @@ from compose_jax.models.relation import GeometricRelationEncoder, GeometricRelat
 
 __all__ = [
     "ABLATIONS",
+    "AgPose",
+    "AgPoseConfig",
+    "AgPoseOutput",
     "COMPLETION_STRATEGIES",
     "IMAGE_ENCODERS",
     "MLP",
@@ -70,6 +81,7 @@ __all__ = [
     "SharedMLP",
     "SmallCNN",
     "ablation_config",
+    "agpose_tiny_config",
     "apply",
     "canonical_image_encoder",
     "count_params",
@@ -77,6 +89,7 @@ __all__ = [
     "forward",
     "freeze",
     "gather_pixel_features",
+    "load_agpose",
     "multi_head_attention",
     "random_weights_for_benchmarks",
     "register_image_encoder",

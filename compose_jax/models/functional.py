@@ -17,17 +17,25 @@ from collections.abc import Mapping
 import jax
 from flax import nnx
 
+from compose_jax.models.agpose import AgPose, AgPoseConfig
 from compose_jax.models.compose import ComPose, ComPoseOutput
 from compose_jax.models.config import ComPoseConfig
 
 
-def create_model(config: ComPoseConfig, rngs: nnx.Rngs | int = 0) -> ComPose:
-    """A freshly initialised ``ComPose``; ``rngs`` may be an ``nnx.Rngs`` or an int seed."""
-    if not isinstance(config, ComPoseConfig):
-        raise ValueError(f"config must be a ComPoseConfig, got {type(config).__name__}")
+def create_model(config: ComPoseConfig | AgPoseConfig, rngs: nnx.Rngs | int = 0) -> nnx.Module:
+    """A freshly initialised ``ComPose`` (or ``AgPose`` for an ``AgPoseConfig``); ``rngs`` may
+    be an ``nnx.Rngs`` or an int seed."""
+    if not isinstance(config, ComPoseConfig | AgPoseConfig):
+        raise ValueError(
+            f"config must be a ComPoseConfig or AgPoseConfig, got {type(config).__name__}"
+        )
     if isinstance(rngs, int):
         rngs = nnx.Rngs(rngs)
-    return ComPose(config, rngs=rngs)
+    return (
+        AgPose(config, rngs=rngs)
+        if isinstance(config, AgPoseConfig)
+        else ComPose(config, rngs=rngs)
+    )
 
 
 def split_model(model: nnx.Module) -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
@@ -36,11 +44,22 @@ def split_model(model: nnx.Module) -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
     return nnx.split(model, nnx.Param, ...)
 
 
-def apply(model: ComPose, batch: Mapping[str, jax.Array]) -> ComPoseOutput:
+def apply(model: ComPose, batch: Mapping[str, jax.Array], *, key: jax.Array | None = None):
     """``model`` called on a batch dict: ``points`` (B, N, 3) float32 and ``category`` (B,)
     int32; for RGB-D also ``rgb`` (B, S, S, 3) float32 + ``choose`` (B, N) int32, or
     ``image_features`` (B, N, C_img) float32. Other keys (targets) are ignored. The module's
-    train/eval mode is the caller's."""
+    train/eval mode is the caller's. ``key``: the random key of an ``AgPose`` training forward
+    (its in-network augmentation); ComPose draws nothing and ignores it. Returns the network's
+    output (``ComPoseOutput`` or ``AgPoseOutput``)."""
+    if isinstance(model, AgPose):
+        return model(
+            batch["points"],
+            batch["category"],
+            rgb=batch.get("rgb"),
+            choose=batch.get("choose"),
+            image_features=batch.get("image_features"),
+            key=key,
+        )
     return model(
         batch["points"],
         batch["category"],
@@ -57,6 +76,7 @@ def forward(
     batch: Mapping[str, jax.Array],
     *,
     train: bool,
+    key: jax.Array | None = None,
 ) -> tuple[ComPoseOutput, nnx.State]:
     """Pure forward pass.
 
@@ -68,6 +88,7 @@ def forward(
         ``rgb`` (B, S, S, 3) float32 and ``choose`` (B, N) int32, or ``image_features``
         (B, N, C_img) float32.
       train: BatchNorm uses batch statistics and updates ``rest`` when True.
+      key: passed to ``apply`` (AG-Pose's training augmentation).
 
     Returns:
       (ComPoseOutput, new rest). In eval mode the returned rest equals the input.
@@ -83,7 +104,7 @@ def forward(
         model.train()
     else:
         model.eval()
-    out = apply(model, batch)
+    out = apply(model, batch, key=key)
     _, _, new_rest = nnx.split(model, nnx.Param, ...)
     return out, new_rest
 

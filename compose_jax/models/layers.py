@@ -134,8 +134,8 @@ class MultiHeadAttention(nnx.Module):
 class FeedForward(nnx.Module):
     """LN -> Linear(D, F) -> ReLU -> Linear(F, D), used with a residual add."""
 
-    def __init__(self, dim: int, hidden: int, *, rngs: nnx.Rngs):
-        self.norm = nnx.LayerNorm(dim, rngs=rngs)
+    def __init__(self, dim: int, hidden: int, *, layer_norm_epsilon: float = 1e-6, rngs: nnx.Rngs):
+        self.norm = nnx.LayerNorm(dim, epsilon=layer_norm_epsilon, rngs=rngs)
         self.mlp = MLP(dim, (hidden, dim), rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -152,13 +152,15 @@ class SelfAttentionBlock(nnx.Module):
         num_heads: int = 4,
         ffn_dim: int | None = None,
         implementation: str = "auto",
+        layer_norm_epsilon: float = 1e-6,
         rngs: nnx.Rngs,
     ):
-        self.norm = nnx.LayerNorm(dim, rngs=rngs)
+        eps = layer_norm_epsilon  # flax's default; AG-Pose's PyTorch blocks use 1e-5
+        self.norm = nnx.LayerNorm(dim, epsilon=eps, rngs=rngs)
         self.attn = MultiHeadAttention(
             dim, num_heads=num_heads, implementation=implementation, rngs=rngs
         )
-        self.ffn = FeedForward(dim, ffn_dim or dim, rngs=rngs)
+        self.ffn = FeedForward(dim, ffn_dim or dim, layer_norm_epsilon=eps, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (..., T, D) -> (..., T, D)."""
@@ -185,9 +187,11 @@ class CrossAttentionBlock(nnx.Module):
         ffn_dim: int | None = None,
         with_self_attention: bool = True,
         implementation: str = "auto",
+        layer_norm_epsilon: float = 1e-6,
         rngs: nnx.Rngs,
     ):
-        self.norm_ca = nnx.LayerNorm(dim, rngs=rngs)
+        eps = layer_norm_epsilon  # flax's default; AG-Pose's PyTorch blocks use 1e-5
+        self.norm_ca = nnx.LayerNorm(dim, epsilon=eps, rngs=rngs)
         self.cross = MultiHeadAttention(
             dim,
             kv_dim=memory_dim,
@@ -197,11 +201,11 @@ class CrossAttentionBlock(nnx.Module):
         )
         self.with_self_attention = with_self_attention
         if with_self_attention:
-            self.norm_sa = nnx.LayerNorm(dim, rngs=rngs)
+            self.norm_sa = nnx.LayerNorm(dim, epsilon=eps, rngs=rngs)
             self.self_attn = MultiHeadAttention(
                 dim, num_heads=num_heads, implementation=implementation, rngs=rngs
             )
-        self.ffn = FeedForward(dim, ffn_dim or dim, rngs=rngs)
+        self.ffn = FeedForward(dim, ffn_dim or dim, layer_norm_epsilon=eps, rngs=rngs)
 
     def __call__(
         self, x: jax.Array, memory: jax.Array, *, memory_mask: jax.Array | None = None

@@ -81,34 +81,52 @@ def _bn_relu(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
 
 
 class SharedMLP(nnx.Module):
-    """Per-point Linear(no bias) -> BatchNorm -> ReLU stack (PyTorch ``SharedMLP`` with bn=True)."""
+    """Per-point Linear(no bias) -> BatchNorm -> ReLU stack (PyTorch ``SharedMLP`` with bn=True).
+
+    ``use_bias`` / ``final_activation=False`` give the Conv1d(bias) -> BN -> ReLU stacks of
+    AG-Pose's GAFA and NOCS MLPs, whose last BN has no ReLU after it (models/agpose_modules.py).
+    """
 
     def __init__(
-        self, in_features: int, widths: Sequence[int], *, bn_momentum: float, rngs: nnx.Rngs
+        self,
+        in_features: int,
+        widths: Sequence[int],
+        *,
+        bn_momentum: float,
+        use_bias: bool = False,
+        final_activation: bool = True,
+        rngs: nnx.Rngs,
     ):
         dims = (in_features, *widths)
         init = nnx.initializers.kaiming_normal()  # Kaiming-normal conv init as in §2
         self.linears = nnx.List(
             [
-                nnx.Linear(a, b, use_bias=False, kernel_init=init, rngs=rngs)
+                nnx.Linear(a, b, use_bias=use_bias, kernel_init=init, rngs=rngs)
                 for a, b in zip(dims[:-1], dims[1:])
             ]
         )
         self.norms = nnx.List(
             [nnx.BatchNorm(b, momentum=bn_momentum, epsilon=1e-5, rngs=rngs) for b in widths]
         )
+        self.use_bias = use_bias
+        self.final_activation = final_activation
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (..., in_features) float -> (..., widths[-1]); BN statistics over all leading axes."""
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
-        for layer, norm in zip(self.linears, self.norms):
-            x = _bn_relu(norm, linear(layer, x))
+        last = len(self.linears) - 1
+        for i, (layer, norm) in enumerate(zip(self.linears, self.norms)):
+            z = linear(layer, x)
+            x = norm(z) if i == last and not self.final_activation else _bn_relu(norm, z)
         return x.reshape(*lead, x.shape[-1])
 
     def after_first_product(self, z: jax.Array) -> jax.Array:
         """The MLP given its first layer's product z = x W1 (..., widths[0]): BN -> ReLU, then the
-        remaining layers. ``mlp(x) == mlp.after_first_product(x @ W1)``."""
+        remaining layers. ``mlp(x) == mlp.after_first_product(x @ W1)`` for the default bias-free
+        MLP with a final ReLU (the PointNet++ levels)."""
+        if self.use_bias or not self.final_activation:
+            raise ValueError("after_first_product needs a bias-free SharedMLP with a final ReLU")
         lead = z.shape[:-1]
         x = _bn_relu(self.norms[0], z.reshape(-1, z.shape[-1]))
         for layer, norm in zip(self.linears[1:], self.norms[1:]):

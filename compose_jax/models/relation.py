@@ -132,13 +132,19 @@ class GeometricRelationLayer(nnx.Module):
             return x + block.ffn(x)
 
     def _global_mean(self, kpt):
-        """mean_j MLP(s (k_i - k_j)) with the first layer per keypoint and the last after the
-        mean (module docstring). (B, M, 3) -> (B, M, D)."""
-        g1, g2, g3 = (_kb(layer) for layer in self.global_embed.mlp.layers)
-        a = _rows(self.global_embed.xyz_scale * kpt, g1[0])  # (B, M, H)
-        h = jax.nn.relu(a[:, :, None, :] - a[:, None, :, :] + g1[1])  # (B, M, M, H)
-        h = jax.nn.relu(_rows(h, *g2))
-        return _rows(h.mean(axis=2), *g3)
+        return mean_relative_embedding(self.global_embed, kpt)
+
+
+def mean_relative_embedding(embed: PositionEmbedding, kpt: jax.Array) -> jax.Array:
+    """mean_j embed(k_i - k_j) for a 3-layer ``PositionEmbedding``, with the first layer per
+    keypoint and the last after the mean (module docstring). (B, M, 3) -> (B, M, D).
+
+    Also AG-Pose's GAFA ``fc_delta_l`` term (models/agpose_modules.py)."""
+    g1, g2, g3 = (_kb(layer) for layer in embed.mlp.layers)
+    a = _rows(embed.xyz_scale * kpt, g1[0])  # (B, M, H)
+    h = jax.nn.relu(a[:, :, None, :] - a[:, None, :, :] + g1[1])  # (B, M, M, H)
+    h = jax.nn.relu(_rows(h, *g2))
+    return _rows(h.mean(axis=2), *g3)
 
 
 class GeometricRelationEncoder(nnx.Module):

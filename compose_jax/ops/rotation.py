@@ -89,22 +89,37 @@ def _normalize(v, eps):
     return v / jnp.maximum(safe_norm(v)[..., None], eps)
 
 
-def rotation_6d_to_matrix(d6: jax.Array, eps: float = 1e-8) -> jax.Array:
+ROTATION_6D_CONVENTIONS = ("zhou", "agpose")
+
+
+def rotation_6d_to_matrix(
+    d6: jax.Array, eps: float = 1e-8, *, convention: str = "zhou"
+) -> jax.Array:
     """Zhou et al. (CVPR 2019) 6-D representation to a rotation matrix by Gram-Schmidt.
 
-    pytorch3d's convention: the 6 numbers are the first two ROWS of the matrix, so
-    ``matrix_to_rotation_6d(rotation_6d_to_matrix(d6))`` is ``d6`` for an orthonormal pair.
+    ``convention="zhou"``: pytorch3d's convention, the 6 numbers are the first two ROWS of the
+    matrix, so ``matrix_to_rotation_6d(rotation_6d_to_matrix(d6))`` is ``d6`` for an orthonormal
+    pair. ``convention="agpose"``: AG-Pose's ``Ortho6d2Mat`` (``Leeiieeo/AG-Pose:
+    utils/rotation_utils.py``), with u = d6[:3], v = d6[3:]: the SECOND vector fixes the y axis,
+    y = v/|v|, z = (u x y)/|u x y|, x = y x z, and R has the COLUMNS [x, y, z].
 
     Args:
       d6: (..., 6) float.
       eps: norm floor (a zero vector maps to a finite matrix instead of NaN).
+      convention: one of ``ROTATION_6D_CONVENTIONS``.
 
     Returns:
       (..., 3, 3) rotations.
     """
     if jnp.ndim(d6) < 1 or jnp.shape(d6)[-1] != 6:
         raise ValueError(f"d6 must have shape (..., 6), got shape {jnp.shape(d6)}")
+    if convention not in ROTATION_6D_CONVENTIONS:
+        raise ValueError(f"convention must be one of {ROTATION_6D_CONVENTIONS}, got {convention!r}")
     a1, a2 = d6[..., :3], d6[..., 3:]
+    if convention == "agpose":
+        y = _normalize(a2, eps)
+        z = _normalize(jnp.cross(a1, y), eps)
+        return jnp.stack([jnp.cross(y, z), y, z], axis=-1)
     b1 = _normalize(a1, eps)
     b2 = _normalize(a2 - jnp.sum(b1 * a2, axis=-1, keepdims=True) * b1, eps)
     b3 = jnp.cross(b1, b2)
