@@ -38,6 +38,8 @@ def _parser():
                    help="orientation convention, e.g. mug=up:+z,front:-y or shapenet (all "
                         "categories); sidecar <name>.orient.json files override it")  # fmt: skip
     m.add_argument("--strict", action="store_true", help="stop at the first broken mesh")
+    m.add_argument("--max_nonmanifold", type=float, default=0.05,
+                   help="accepted fraction of edges shared by 3+ faces")  # fmt: skip
     m.add_argument("--preview", metavar="PNG", help="write the orientation preview sheet")
     m.add_argument("--preview_max", type=int, default=64, help="meshes drawn in the preview")
     return p
@@ -66,7 +68,8 @@ def _dataset(args):
     if not args.meshes:
         return ProceduralDataset(**kwargs)
     ds = MeshDataset(mesh_root=os.path.abspath(args.meshes), strict=args.strict,
-                     orientation=_orientation(args.orient), **kwargs)  # fmt: skip
+                     orientation=_orientation(args.orient),
+                     max_nonmanifold=args.max_nonmanifold, **kwargs)  # fmt: skip
     _ = ds.library  # load (and validate) once here: strict errors and the report come first
     return ds
 

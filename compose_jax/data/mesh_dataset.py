@@ -38,7 +38,7 @@ class MeshDataset(ProceduralDataset):
     orientation: tuple = ()
     strict: bool = False
     size_range: tuple = (1e-3, 1e4)
-    max_nonmanifold: float = 0.02
+    max_nonmanifold: float = 0.05
 
     def __post_init__(self):
         super().__post_init__()

@@ -127,7 +127,7 @@ class MeshOptions:
     orientation: tuple = ()
     strict: bool = False
     size_range: tuple = (1e-3, 1e4)
-    max_nonmanifold: float = 0.02
+    max_nonmanifold: float = 0.05
 
 
 class MeshLibrary(NamedTuple):
