@@ -52,6 +52,7 @@ nav:
   - Guides:
       - Training: training.md
       - Data: data.md
+      - Your own meshes: meshes.md
       - Evaluation: evaluation.md
       - NOCS evaluation semantics: nocs_eval.md
       - Geometric ops: ops.md
