@@ -45,8 +45,9 @@ def categories_of(dataset: str) -> tuple[str, ...]:
     return HOUSECAT_CATEGORIES if dataset == "housecat6d" else CATEGORIES
 
 
-SPLITS = {"train": 0, "val": 1, "test": 2}
-"""Split name -> split id used in the per-sample random seeds."""
+SPLITS = {"train": 0, "val": 1, "test": 2, "clutter": 3}
+"""Split name -> split id used in the per-sample random seeds ("clutter": the harder procedural
+test split, drawn from the test split's shapes, ``clutter.CLUTTER_SPLIT``)."""
 
 MIN_VALID_PIXELS = 16
 """Instances with this many or fewer valid (mask and depth > 0) pixels are skipped (arch. §9)."""

@@ -14,7 +14,14 @@ import functools
 import numpy as np
 
 from compose_jax.data._constants import SPLITS, resolve_intrinsics
+from compose_jax.data.clutter import (
+    CLUTTER_SPLIT,
+    CLUTTER_TAG,
+    MASK_TAG,
+    Clutter,
+)
 from compose_jax.data.depth_fill import fill_depth_holes
+from compose_jax.data.masks import mask_perturbation
 from compose_jax.data.sample import INPUT_CLOUDS, frame_samples, mesh_surface
 from compose_jax.data.scenes import cached_shape, make_scene
 from compose_jax.data.shapes import sample_model_points
@@ -43,7 +50,9 @@ class ProceduralDataset:
     Shape instances come from disjoint per-split pools (``shapes.shape_instance_id``).
 
     Attributes:
-      split: "train", "val" or "test".
+      split: "train", "val", "test" or "clutter" (the harder test split: the test split's
+        shapes in other frames with ``clutter.CLUTTER_SPLIT``'s objects and occlusions,
+        whatever ``clutter``, ``min_objects`` and ``max_objects`` say).
       seed: int dataset seed.
       num_frames: frames per epoch, or None for an endless stream.
       image_size: (H, W); 480x640 by default (CAMERA25).
@@ -55,6 +64,9 @@ class ProceduralDataset:
       fill_holes: fill missing depth before masking (``depth_fill``), as for NOCS frames.
       input_cloud: "partial" (observed points) or "complete" (the oracle: points drawn from the
         shape's mesh and posed in the camera frame, ``sample.frame_samples``; depth-only).
+      clutter: the cluttered stream's knobs (``clutter.Clutter``; default all off). Its
+        imperfect masks and OccAug apply only when augmenting; "test" and "clutter" refuse any
+        knob (their definitions are fixed).
     """
 
     split: str = "train"
@@ -74,9 +86,17 @@ class ProceduralDataset:
     depth_noise: bool = True
     fill_holes: bool = False
     input_cloud: str = "partial"
+    clutter: Clutter = Clutter()
 
     def __post_init__(self):
         split_id_of(self.split)
+        if not isinstance(self.clutter, Clutter):
+            raise ValueError(f"clutter: expected a clutter.Clutter, got {type(self.clutter)}")
+        if self.split in ("test", "clutter") and not self.clutter.is_off:
+            raise ValueError(
+                f"clutter: split {self.split!r} has a fixed definition and takes no clutter "
+                f"knob, got {self.clutter}"
+            )
         if self.input_cloud not in INPUT_CLOUDS:
             raise ValueError(
                 f"input_cloud: expected one of {INPUT_CLOUDS}, got {self.input_cloud!r}"
@@ -118,21 +138,30 @@ class ProceduralDataset:
         """(num_model_points, 3) canonical model points of an instance's ``shape``."""
         return cached_model_points(shape.category, shape.instance_id, self.num_model_points)
 
+    @property
+    def scene_clutter(self):
+        """The frame-level clutter this split renders (``CLUTTER_SPLIT`` for "clutter")."""
+        return CLUTTER_SPLIT if self.split == "clutter" else self.clutter
+
     def frame(self, index, *, with_color=None):
         """Render frame ``index`` (a ``scenes.Frame``); colour defaults to ``with_rgb``."""
         sid = split_id_of(self.split)
         rng = np.random.default_rng([int(self.seed), sid, int(index)])
+        clutter = self.scene_clutter
+        objects = clutter.objects or (self.min_objects, self.max_objects)
         return make_scene(
             rng,
-            split_id=sid,
+            split_id=SPLITS["test"] if self.split == "clutter" else sid,
             num_shapes=self.pool_size,
             intrinsics=self.k,
             image_size=tuple(self.image_size),
-            min_objects=self.min_objects,
-            max_objects=self.max_objects,
+            min_objects=objects[0],
+            max_objects=objects[1],
             depth_noise=self.depth_noise,
             with_color=self.with_rgb if with_color is None else with_color,
             shape_source=self.shape_source(),
+            clutter=None if clutter.is_off else clutter,
+            clutter_rng=np.random.default_rng([int(self.seed), sid, int(index), CLUTTER_TAG]),
         )
 
     def load_item(self, index, epoch=0):
@@ -143,6 +172,10 @@ class ProceduralDataset:
         )
         augment = (self.split == "train") if self.augment is None else self.augment
         depth = fill_depth_holes(frame.depth) if self.fill_holes else frame.depth
+        mask_rng = np.random.default_rng(
+            [int(self.seed), split_id_of(self.split), int(index), int(epoch), MASK_TAG]
+        )
+        mask_fn = mask_perturbation(self.clutter, mask_rng, self.image_size[1]) if augment else None
 
         def labels_of(inst):
             def make(ext):
@@ -159,4 +192,4 @@ class ProceduralDataset:
                              occlusion=self.occlusion, num_points=self.num_points,
                              crop_size=self.crop_size,
                              color=frame.color if self.with_rgb else None, augment=augment,
-                             input_cloud=self.input_cloud)  # fmt: skip
+                             input_cloud=self.input_cloud, mask_fn=mask_fn)  # fmt: skip

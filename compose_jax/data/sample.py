@@ -234,6 +234,7 @@ def frame_samples(
     color,
     augment,
     input_cloud="partial",
+    mask_fn=None,
 ):
     """The per-instance step every reader shares: extract each instance's points (OccAug first),
     count the ones with too few valid pixels, build the sample, augment it.
@@ -250,6 +251,9 @@ def frame_samples(
       augment: apply `augment_sample` to every kept sample.
       input_cloud: "partial" (the observed points) or "complete" (the oracle: `complete_cloud`
         replaces them before augmentation; depth-only, ``color`` must be None).
+      mask_fn: None, or ``fn(mask (H, W) bool) -> (H, W) bool`` applied to each instance's mask
+        before OccAug and extraction (the training stream's imperfect masks,
+        ``masks.mask_perturbation``); the sample's targets stay the instance's own.
 
     Returns:
       (samples, skipped): the sample dicts and the number of instances skipped (<= 16 valid
@@ -266,9 +270,10 @@ def frame_samples(
     oracle_rng = rng.spawn(1)[0] if oracle else None  # leaves `rng`'s own sequence unchanged
     samples, skipped = [], 0
     for mask_id, labels in instances:
+        inst_mask = instance_mask == int(mask_id)
         ext = extract_instance(
             depth,
-            instance_mask == int(mask_id),
+            inst_mask if mask_fn is None else mask_fn(inst_mask),
             intrinsics,
             rng,
             occlusion=occlusion,

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from compose_jax.data import occluders as _occluders
 from compose_jax.data import render as _render
 from compose_jax.data._constants import CATEGORIES, MUG_ID, SCALE_RANGE
 from compose_jax.data.shapes import Shape, make_shape, shape_instance_id
@@ -205,6 +206,8 @@ def make_scene(
     handle_min_pixels=4,
     with_color=True,
     shape_source=None,
+    clutter=None,
+    clutter_rng=None,
 ):
     """Draw and render one procedural frame.
 
@@ -218,6 +221,8 @@ def make_scene(
         are the same either way, so depth, masks and poses do not depend on it).
       shape_source: None (the procedural families of ``shapes``) or a callable
         ``(rng, n) -> [Shape]`` of canonical shapes (``meshes.MeshSource``: user meshes).
+      clutter: None or a ``clutter.Clutter``: distractors, border truncation and flying pixels
+        (``occluders``), drawn from ``clutter_rng`` only, so ``rng``'s draws are unchanged.
     Returns:
       ``Frame``.
     """
@@ -229,6 +234,11 @@ def make_scene(
     centres = np.array([t for *_, t in layout])
     spread = float(np.max(np.linalg.norm(centres[:, [0, 2]] - centres[:, [0, 2]].mean(0), axis=1)))
     r_cw, cam_pos = _camera(rng, centres.mean(0), spread)
+    distractors = []
+    if clutter is not None and not clutter.is_off:
+        r_cw, distractors = _occluders.clutter_view(
+            clutter_rng, clutter, layout, r_cw, cam_pos, intrinsics, image_size
+        )
     poses = [(r_cw @ r_wo, r_cw @ (t_wo - cam_pos)) for *_, r_wo, t_wo in layout]
     objects = [
         _render.RenderedObject(
@@ -255,6 +265,7 @@ def make_scene(
         light=light,
         ambient=ambient,
         with_color=with_color,
+        occluders=_occluders.to_camera(distractors, r_cw, cam_pos),
     )
     gain, noise_rng = rng.uniform(0.8, 1.2), np.random.default_rng(rng.integers(2**63))
     color = None
@@ -262,9 +273,16 @@ def make_scene(
         noise = noise_rng.standard_normal(out.color.shape, dtype=np.float32)
         color = out.color.astype(np.float32) * np.float32(gain) + np.float32(2.0) * noise
         color = np.clip(color, 0, 255).astype(np.uint8)
-    depth = _render.corrupt_depth(out.depth, rng) if depth_noise else out.depth
+    flying = {} if clutter is None else dict(flying=clutter.flying_pixels, flying_rng=clutter_rng)
+    depth = _render.corrupt_depth(out.depth, rng, **flying) if depth_noise else out.depth
     instances = []
+    # a cluttered frame annotates only what is in view (truncation may turn an object out of
+    # the frame, a distractor may hide one whole); the plain scene keeps every object
+    if clutter is not None:
+        seen = np.bincount(out.mask.ravel(), minlength=len(layout) + 1)[1:] > 0
     for slot, ((c, shape, scale, _, _), (r, t)) in enumerate(zip(layout, poses)):
+        if clutter is not None and not seen[slot]:
+            continue
         vis = bool(out.part_pixels[slot] >= handle_min_pixels) if c == MUG_ID else True
         instances.append(Instance(c, shape, r, t, scale, scale * shape.extents, vis, slot + 1))
     k = np.asarray(intrinsics, np.float64)

@@ -15,6 +15,7 @@ import jax
 import ml_collections
 
 from compose_jax.data import BatchIterator, ProceduralDataset
+from compose_jax.data.clutter import Clutter
 from compose_jax.data.mixture import MixedBatchIterator, split_batch
 from compose_jax.models import ComPoseConfig
 
@@ -94,6 +95,8 @@ def make_dataset(data: ml_collections.ConfigDict, model: ComPoseConfig, split: s
             max_objects=data.max_objects,
             **common,
         )
+        if split == "train":  # the clutter knobs shape the training stream only
+            kwargs["clutter"] = Clutter.from_mapping(data.get("clutter", {}))
         return ProceduralDataset(**(kwargs | overrides))
     if source == "meshes":  # user meshes in the procedural scenes, or their shards
         from compose_jax.data.mesh_dataset import open_mesh_source
