@@ -10,10 +10,27 @@ Variants (`--config configs/default.py:VARIANT[,VARIANT]`):
   paper      the paper's schedule on the procedural data: batch 24, 200k steps (for a GPU);
   rgbd       the RGB-D network (D = 256, image branch) on procedural colour crops;
   runlocal   tiny widths and six steps, for smoke runs and tests;
+  clutter    the cluttered training stream (docs/data.md §2.1): 2-5 objects, 1-3 distractor
+             occluders, border truncation, detector-like masks, training OccAug, flying pixels;
+             validation and test splits unchanged (combine with long: `:clutter,long`);
   <ablation> any name in compose_jax.models.ABLATIONS (static_query, pointr, adapointr, ...).
 """
 
 from compose_jax.train.config import apply_variants, base_config
+
+# the `clutter` variant's knobs (compose_jax.data.clutter.Clutter); a first guess, to be replaced
+# by measured values (issue 21): each part about as often as the clutter it imitates
+CLUTTER_STREAM = dict(
+    objects=(2, 5),
+    distractors=(1, 3),
+    truncation=0.3,
+    truncation_range=(0.1, 0.5),
+    mask_noise=0.5,
+    mask_noise_px=3,
+    occaug_p=0.3,
+    occaug_range=(0.1, 0.4),
+    flying_pixels=0.3,
+)
 
 
 def get_config(arg=None):
@@ -32,6 +49,9 @@ def get_config(arg=None):
     c.train.eval_batches = 0
     c.train.checkpoint_every = 50
     names = [a for a in (arg or "").split(",") if a]
+    if "clutter" in names:
+        names.remove("clutter")
+        c.data.clutter.update(CLUTTER_STREAM)
     if "long" in names:
         names.remove("long")
         c.data.batch_size, c.data.num_workers = 24, 2

@@ -174,21 +174,33 @@ def housecat_frames(ds, num_frames: int | None = None) -> Iterator[Frame]:
                     intrinsics_matrix(*fr["k"]))  # fmt: skip
 
 
-def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int) -> Iterator[Frame]:
+TEST_SPLITS = ("test", "clutter")
+"""`make_frames` splits: the test split, or (procedural only) the harder "clutter" split."""
+
+
+def make_frames(data_cfg, model_cfg, *, occlusion: float, num_frames: int,
+                split: str = "test") -> Iterator[Frame]:  # fmt: skip
     """The test frames of `data_cfg.dataset` with OccAug fraction `occlusion`: the reader comes
     from `train.data.make_dataset` (as in training: same root, hole filling, crop), on the test
-    split (CAMERA25: val), without augmentation; NOCS frames use the Mask R-CNN detections."""
+    split (CAMERA25: val), without augmentation; NOCS frames use the Mask R-CNN detections.
+    `split="clutter"` picks the procedural clutter split (docs/data.md §2.1) instead."""
     from compose_jax.train.data import make_dataset
 
     name = data_cfg.dataset
+    if split not in TEST_SPLITS or (split == "clutter" and name != "procedural"):
+        raise ValueError(
+            f"split: expected 'test' (or 'clutter' for the procedural data), got {split!r} "
+            f"for data.dataset={name!r}"
+        )
     kw = dict(occlusion=float(occlusion), augment=False)
     if name in ("procedural", "meshes"):  # meshes: a mesh folder in the procedural scenes
-        ds = make_dataset(data_cfg, model_cfg, "test", int(data_cfg.seed), num_frames=num_frames,
+        ds = make_dataset(data_cfg, model_cfg, split, int(data_cfg.seed), num_frames=num_frames,
                           **kw)  # fmt: skip
         return procedural_frames(ds, num_frames)
     if name in ("camera25", "real275"):
-        split = "val" if name == "camera25" else "test"
-        ds = make_dataset(data_cfg, model_cfg, split, int(data_cfg.seed), masks="mrcnn", **kw)
+        nocs_split = "val" if name == "camera25" else "test"
+        ds = make_dataset(data_cfg, model_cfg, nocs_split, int(data_cfg.seed), masks="mrcnn",
+                          **kw)  # fmt: skip
         return nocs_detection_frames(ds, num_frames)
     if name == "housecat6d":
         ds = make_dataset(data_cfg, model_cfg, "test", int(data_cfg.seed), **kw)

@@ -23,6 +23,7 @@ import numbers
 import ml_collections
 
 from compose_jax.conventions import NOCS_SYMMETRIC_IDS
+from compose_jax.data.clutter import CLUTTER_DEFAULTS, Clutter
 from compose_jax.data.mixture import split_batch
 from compose_jax.data.sample import INPUT_CLOUDS
 from compose_jax.models import (
@@ -153,6 +154,9 @@ def base_config() -> ml_collections.ConfigDict:
     # points drawn from the object's complete surface, posed in the camera frame; depth-only;
     # procedural and NOCS-layout data; docs/compare.md)
     c.data.input_cloud = "partial"
+    # the procedural training stream's clutter (objects, distractors, truncation, imperfect masks,
+    # training OccAug, flying pixels; compose_jax.data.clutter, docs/data.md §2.1): all off
+    c.data.clutter = ml_collections.ConfigDict(dict(CLUTTER_DEFAULTS))
 
     c.optim = ml_collections.ConfigDict()
     c.optim.learning_rate = 1e-3  # paper: Adam, 1e-3, cosine annealing
@@ -291,6 +295,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"config.data.dataset must be one of {', '.join(DATASETS)}; got {d.dataset!r}"
         )
     validate_data_sources(d)
+    try:
+        Clutter.from_mapping(d.get("clutter", {}))
+    except ValueError as err:
+        raise ConfigError(f"config.data.clutter.{err}") from err
     validate_input_cloud(config)
     validate_optim(config)
     validate_loss(config)
