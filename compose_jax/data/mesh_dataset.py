@@ -32,6 +32,7 @@ class MeshDataset(ProceduralDataset):
         ``(("mug", "up:+z,front:-x"),)`` (``meshes.parse_orientation``).
       strict: a broken mesh raises instead of being skipped and counted.
       size_range / max_nonmanifold: the broken-mesh limits (``meshes.MeshOptions``).
+      cache: keep normalised meshes in ``<mesh_root>/.mesh_cache`` (``mesh_cache``).
     """
 
     mesh_root: str = ""
@@ -39,6 +40,7 @@ class MeshDataset(ProceduralDataset):
     strict: bool = False
     size_range: tuple = (1e-3, 1e4)
     max_nonmanifold: float = 0.05
+    cache: bool = True
 
     def __post_init__(self):
         super().__post_init__()
@@ -53,7 +55,7 @@ class MeshDataset(ProceduralDataset):
     @property
     def options(self):
         return MeshOptions(str(self.mesh_root), self.orientation, bool(self.strict),
-                           self.size_range, float(self.max_nonmanifold))  # fmt: skip
+                           self.size_range, float(self.max_nonmanifold), bool(self.cache))  # fmt: skip
 
     @property
     def library(self):

@@ -17,7 +17,8 @@ bounding box and scaled to a unit box diagonal, the NOCS normalisation (Wang et 
 generator, renderer and model-point sampler treat it like a procedural shape.
 
 Broken meshes (``MESH_PROBLEMS``) are skipped and counted, or raise ``ValueError`` naming the
-file and the reason when ``strict``. Loading is memoised per process (``load_mesh_library``).
+file and the reason when ``strict``. Loading is memoised per process (``load_mesh_library``) and
+on disk per mesh (``mesh_cache``).
 """
 
 import dataclasses
@@ -30,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 import trimesh
 
+from compose_jax.data import mesh_cache
 from compose_jax.data._constants import CATEGORIES, MUG_ID
 from compose_jax.data.shapes import Shape
 
@@ -121,6 +123,7 @@ class MeshOptions:
       strict: raise on the first broken mesh instead of skipping it.
       size_range: accepted bounding-box diagonal in file units (outside: "wrong units").
       max_nonmanifold: accepted fraction of edges shared by 3 or more faces.
+      cache: keep normalised meshes in ``<root>/.mesh_cache`` (``mesh_cache``).
     """
 
     root: str
@@ -128,6 +131,7 @@ class MeshOptions:
     strict: bool = False
     size_range: tuple = (1e-3, 1e4)
     max_nonmanifold: float = 0.05
+    cache: bool = True
 
 
 class MeshLibrary(NamedTuple):
@@ -279,9 +283,27 @@ def mesh_files(root):
     return out
 
 
-def _instance_id(path):
+def _load_one(path, category, rotation, options):
+    """The normalised ``Shape`` of one file (through the on-disk cache); raises BrokenMesh."""
     with open(path, "rb") as f:
-        return int.from_bytes(hashlib.sha256(f.read()).digest()[:4], "little") >> 1
+        digest = hashlib.sha256(f.read())
+    instance_id = int.from_bytes(digest.digest()[:4], "little") >> 1
+    key = mesh_cache.cache_key(digest.hexdigest(), rotation, options)
+    hit = mesh_cache.read_entry(options.root, key) if options.cache else None
+    if isinstance(hit, str):
+        raise BrokenMesh(hit)
+    if hit is not None:
+        mesh = trimesh.Trimesh(hit[0], hit[1], process=False)
+        return Shape(mesh, hit[2].astype(np.int8), int(category), instance_id, mesh.extents.copy())
+    try:
+        shape = normalise(check_mesh(_read(path), options), rotation, category, instance_id)
+    except BrokenMesh as e:
+        if options.cache:
+            mesh_cache.write_entry(options.root, key, reason=str(e))
+        raise
+    if options.cache:
+        mesh_cache.write_entry(options.root, key, shape=shape)
+    return shape
 
 
 @functools.lru_cache(maxsize=8)
@@ -309,8 +331,7 @@ def load_mesh_library(options):
                 rotation = _rotation_for(path, category, options, folder_specs[category])
             except ValueError as e:
                 raise BrokenMesh(f"bad orientation ({e})") from None
-            mesh = check_mesh(_read(path), options)
-            shape = normalise(mesh, rotation, category, _instance_id(path))
+            shape = _load_one(path, category, rotation, options)
         except BrokenMesh as e:
             if options.strict:
                 raise ValueError(f"{path}: {e}") from None

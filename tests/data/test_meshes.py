@@ -191,3 +191,29 @@ def test_folder_errors_and_an_empty_library(tmp_path):
         ds.frame(0)
     with pytest.raises(ValueError, match="mesh_root"):
         MeshDataset(**SMALL)
+
+
+def test_normalised_meshes_are_cached_on_disk_per_file_orientation_and_limits(
+    tmp_path, monkeypatch
+):
+    from compose_jax.data import meshes
+
+    _write(tmp_path / "can" / "good.stl", trimesh.creation.box(extents=[0.1, 0.2, 0.1]))
+    (tmp_path / "can" / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    first = load_mesh_library(MeshOptions(str(tmp_path)))
+    assert len(list((tmp_path / ".mesh_cache").glob("*.npz"))) == 2
+    load_mesh_library.cache_clear()
+
+    def no_parsing(path):
+        raise AssertionError(f"{path} parsed again")
+
+    monkeypatch.setattr(meshes, "_read", no_parsing)
+    again = load_mesh_library(MeshOptions(str(tmp_path)))  # both from the cache
+    assert again.skipped == first.skipped and again.paths == first.paths
+    np.testing.assert_array_equal(again.shapes[0].mesh.vertices, first.shapes[0].mesh.vertices)
+    assert again.shapes[0].instance_id == first.shapes[0].instance_id
+    for changed in (MeshOptions(str(tmp_path), orientation=(("can", "up:+z,front:+x"),)),
+                    MeshOptions(str(tmp_path), max_nonmanifold=0.1),
+                    MeshOptions(str(tmp_path), cache=False)):  # fmt: skip
+        with pytest.raises(AssertionError, match="parsed again"):
+            load_mesh_library(changed)
