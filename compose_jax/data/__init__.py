@@ -1,6 +1,7 @@
-"""Category-level data: procedural shapes and scenes, NOCS / HouseCat6D readers, a CAMERA25
-writer, augmentation, OccAug and the host-side batch iterator (numpy only; no JAX here, so worker
-processes never initialise it). Sharding onto devices lives in ``compose_jax.sharding``.
+"""Category-level data: procedural shapes and scenes, user meshes (docs/meshes.md), NOCS /
+HouseCat6D readers, a CAMERA25 writer, augmentation, OccAug and the host-side batch iterator
+(numpy only; no JAX here, so worker processes never initialise it). Sharding onto devices
+lives in ``compose_jax.sharding``.
 """
 
 from compose_jax.data._constants import (
@@ -22,6 +23,8 @@ from compose_jax.data._constants import (
 )
 from compose_jax.data.augment import augment_sample, jitter_colour, occlude_mask
 from compose_jax.data.housecat import HouseCat6DDataset
+from compose_jax.data.mesh_dataset import MeshDataset, open_mesh_source
+from compose_jax.data.meshes import MeshOptions, load_mesh_library, parse_orientation
 from compose_jax.data.mixture import MixtureDataset
 from compose_jax.data.nocs import NocsDataset
 from compose_jax.data.nocs_writer import export_camera25, export_nocs
@@ -41,6 +44,11 @@ from compose_jax.data.shards import ShardDataset, write_shards
 __all__ = [
     "categories_of",
     "HouseCat6DDataset",
+    "MeshDataset",
+    "MeshOptions",
+    "load_mesh_library",
+    "open_mesh_source",
+    "parse_orientation",
     "MixtureDataset",
     "NocsDataset",
     "ShardDataset",
