@@ -93,22 +93,28 @@ def statistics_markdown(rows):
 
 
 def plot_histograms(stats_by_name, path):
-    """One step histogram of the visible fraction per split (``{name: split_statistics}``)."""
+    """Per split (``{name: split_statistics}``): the histogram of the visible fraction (left) and
+    the share of instances visible at most x (right, where the streams' differences show)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, (hist, cdf) = plt.subplots(1, 2, figsize=(11.0, 4.0))
     for name, stats in stats_by_name.items():
-        v = stats["fractions"]
+        v = np.sort(stats["fractions"])
         weights = np.full(len(v), 100.0 / max(len(v), 1))
-        ax.hist(v, bins=HIST_BINS, weights=weights, histtype="step", linewidth=1.8,
-                label=f"{name} ({len(v)} inst.)")  # fmt: skip
-    ax.set_xlabel("visible fraction v = mask pixels / silhouette pixels alone")
-    ax.set_ylabel("% of instances")
-    ax.legend(loc="upper left")
-    ax.grid(alpha=0.3)
+        label = f"{name} ({len(v)} inst.)"
+        hist.hist(v, bins=HIST_BINS, weights=weights, histtype="step", linewidth=1.8, label=label)
+        share = 100.0 * np.arange(len(v) + 1) / max(len(v), 1)
+        cdf.step(np.r_[0.0, v], share, where="post", label=label)
+    hist.set_ylabel("% of instances")
+    cdf.set_ylabel("% of instances with visible fraction <= x")
+    cdf.set_ylim(0, 50)
+    for ax in (hist, cdf):
+        ax.set_xlabel("visible fraction = mask pixels / silhouette pixels alone")
+        ax.grid(alpha=0.3)
+    hist.legend(loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
