@@ -34,6 +34,15 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from compose_jax._checkpoint_io import (
+    CheckpointWriteError,
+    CorruptCheckpointError,
+    OrbaxErrorCapture,
+    _one_line,
+    stored_config,
+    verify_items,
+    write_failure,
+)
 from compose_jax._tree_digest import (
     _digest,
     _host_leaves,
@@ -44,11 +53,13 @@ from compose_jax._tree_digest import (
 )
 
 __all__ = [
+    "CheckpointWriteError",
     "Checkpointer",
     "CorruptCheckpointError",
     "abstract_like",
     "checkpoint_dir",
     "leaf_checksums",
+    "stored_config",
 ]
 
 CHECKPOINTS = "checkpoints"  # a run's checkpoints live in <workdir>/checkpoints/<step>/
@@ -61,16 +72,8 @@ def checkpoint_dir(workdir: str) -> str:
 
 log = logging.getLogger("compose_jax.checkpoint")
 
+
 _MARKER = "CHECKSUMS_SINCE"  # first step saved with checksums (steps from it on must have them)
-
-
-class CorruptCheckpointError(RuntimeError):
-    """A committed checkpoint step cannot be read, or its contents fail their checksums."""
-
-
-def _one_line(err: BaseException, limit: int = 240) -> str:
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class Checkpointer:
@@ -110,6 +113,8 @@ class Checkpointer:
             self.directory, options=options, item_handlers=handlers
         )
         self.restored_step: int | None = None
+        self._pending: int | None = None  # the step of the save in flight
+        self._capture = OrbaxErrorCapture().install()
 
     def latest_step(self) -> int | None:
         """The newest fully committed step on disk, or None."""
@@ -167,11 +172,16 @@ class Checkpointer:
             data=ocp.args.JsonSave(data_state),
             config=ocp.args.JsonSave(config),
         )
-        started = bool(
-            self._manager.save(
-                step, args=args, force=True, custom_metadata={"integrity": integrity}
+        self.wait()  # the previous save's failure is reported with its own step
+        try:
+            started = bool(
+                self._manager.save(
+                    step, args=args, force=True, custom_metadata={"integrity": integrity}
+                )
             )
-        )
+        except Exception as err:  # noqa: BLE001  (OSError, TensorStore's ValueError, ...)
+            raise self._failed(step, err) from None
+        self._pending = step if started else None
         marker = os.path.join(self.directory, _MARKER)
         if started and jax.process_index() == 0 and not os.path.exists(marker):
             with open(marker, "w") as f:
@@ -321,7 +331,7 @@ class Checkpointer:
             missing = [n for n, v in (("data", data), ("config", config)) if v is None]
             raise CorruptCheckpointError(f"{where} is missing its {missing} item(s)")
         if integrity is not None:
-            self._verify(where, integrity, state, data, config)
+            verify_items(where, integrity, state, data, config)
         return state, dict(data), dict(config)
 
     def _read_config_verified(self, step: int) -> dict:
@@ -342,38 +352,47 @@ class Checkpointer:
             raise CorruptCheckpointError(f"{where}: the config item fails its checksum")
         return dict(config)
 
-    @staticmethod
-    def _verify(where: str, integrity: dict, state: Any, data: Any, config: Any) -> None:
-        if integrity.get("algorithm") != "sha256":
-            raise CorruptCheckpointError(
-                f"{where}: unknown checksum algorithm {integrity.get('algorithm')!r}"
-            )
-        saved = integrity.get("state") or []
-        restored = leaf_checksums(state)
-        if len(saved) != len(restored):
-            raise CorruptCheckpointError(
-                f"{where}: {len(restored)} array leaves restored, {len(saved)} were saved"
-            )
-        for (_, want), (path, got) in zip(saved, restored):
-            if want is not None and got is not None and want != got:
-                raise CorruptCheckpointError(
-                    f"{where}: array {path} does not match its checksum (corrupt data)"
-                )
-        for name, value in (("data", data), ("config", config)):
-            if integrity.get(name) != _json_digest(value):
-                raise CorruptCheckpointError(f"{where}: the {name} item fails its checksum")
-
     def wait(self) -> None:
-        """Block until the background save (if any) is committed."""
-        self._manager.wait_until_finished()
+        """Block until the background save (if any) is committed.
+
+        Raises:
+          CheckpointWriteError: that save failed (e.g. a full disk); its temporary folder has
+            been removed and the message names the step, the folder and the free space.
+        """
+        try:
+            self._manager.wait_until_finished()
+        except Exception as err:  # noqa: BLE001
+            raise self._failed(self._pending, err) from None
+        self._pending = None
+
+    def _failed(self, step: int | None, err: BaseException) -> CheckpointWriteError:
+        self._pending = None
+        for line in self._capture.records:
+            log.debug("orbax: %s", line)
+        self._capture.records.clear()
+        try:
+            self._manager.reload()
+            latest = self._manager.latest_step()
+        except Exception:  # noqa: BLE001
+            latest = None
+        return write_failure(self.directory, step, err, latest)
 
     def close(self) -> None:
         """Wait for pending saves and release the manager's resources."""
-        self._manager.wait_until_finished()
-        self._manager.close()
+        try:
+            self.wait()
+        finally:
+            self._manager.close()
+            self._capture.remove()
 
     def __enter__(self) -> Checkpointer:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        try:  # an error is on its way out already: do not hide it behind a second one
+            self.close()
+        except CheckpointWriteError as err:
+            log.error("%s", err)

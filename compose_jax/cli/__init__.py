@@ -26,9 +26,13 @@ COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "compose_jax_jit
 
 def use_compile_cache() -> str:
     """Point JAX's persistent compilation cache at `$JAX_COMPILATION_CACHE_DIR` (default
-    `~/.cache/compose_jax_jit`); returns the folder."""
+    `~/.cache/compose_jax_jit`), after deleting entries a full disk or a kill cut short (JAX
+    would neither use nor rewrite them: see compose_jax._compile_cache); returns the folder."""
     import jax
 
+    from compose_jax._compile_cache import drop_broken_cache_entries
+
     folder = os.environ.get("JAX_COMPILATION_CACHE_DIR", COMPILE_CACHE)
+    drop_broken_cache_entries(folder)
     jax.config.update("jax_compilation_cache_dir", folder)
     return folder

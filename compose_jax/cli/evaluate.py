@@ -8,6 +8,7 @@ bin/evaluate --workdir runs/demo [--config configs/default.py] [--checkpoint STE
 ```
 """
 
+import errno
 import functools
 import logging
 import sys
@@ -98,9 +99,21 @@ def main(argv):
 
         print(f"error: {one_line(e)}", file=sys.stderr)
         return 2
+    except OSError as e:  # a read-only workdir, a full disk: one line naming the path
+        print(f"error: {_write_error(e)}", file=sys.stderr)
+        return 2
     print(summary["markdown"])
     print(f"wrote {summary['out_dir']}", file=sys.stderr)
     return 0
+
+
+def _write_error(e: OSError) -> str:
+    """One line for an OSError met while writing the evaluation's files."""
+    path = e.filename or _OUT.value or _WORKDIR.value
+    text = f"cannot write {path!s}: {e.strerror or e}"
+    if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        text += " (a read-only workdir?); pass --out_dir DIR to write the evaluation elsewhere"
+    return text
 
 
 def run() -> None:

@@ -1,7 +1,9 @@
 """Train ComPose: bin/train --config configs/default.py --workdir runs/demo [--config.a.b=value].
 
 Re-running the same command resumes from the newest checkpoint in the workdir. SIGTERM / Ctrl-C
-save a checkpoint and exit cleanly. Several hosts: run the same command on each with
+save a checkpoint and exit cleanly. One trainer per workdir: a second one exits with status 2
+naming the holder (host, pid, start); --break_lock takes over a lock record left by a crashed
+machine on a shared filesystem once its heartbeat is stale (docs/reliability.md). Several hosts: run the same command on each with
 --coordinator_address=HOST0:PORT --num_processes=N --process_id=I (or in a SLURM / MPI job).
 """
 
@@ -20,12 +22,19 @@ from compose_jax.cli import use_compile_cache
 @functools.cache
 def _define_flags() -> None:
     """This command's flags, defined on first call (see `compose_jax.cli`)."""
-    global _CONFIG, _WORKDIR, _COORD, _NPROC, _PID
+    global _CONFIG, _WORKDIR, _COORD, _NPROC, _PID, _BREAK_LOCK
     _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (file.py[:variant]).")
     _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints, metrics and plots.")
     _COORD = flags.DEFINE_string("coordinator_address", "", "Multi-host: HOST:PORT of process 0.")
     _NPROC = flags.DEFINE_integer("num_processes", 0, "Multi-host: number of processes.")
     _PID = flags.DEFINE_integer("process_id", -1, "Multi-host: index of this process.")
+    _BREAK_LOCK = flags.DEFINE_bool(
+        "break_lock",
+        False,
+        "Take over the workdir lock record of a trainer on another machine whose heartbeat is "
+        "older than COMPOSE_JAX_LOCK_STALE_S (600 s): for shared filesystems without a "
+        "cross-machine flock, after that machine crashed.",
+    )
     flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -77,8 +86,6 @@ def main(argv):
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
     logging.getLogger("compose_jax").setLevel(logging.INFO)  # Orbax's INFO chatter stays off
     logging.getLogger("absl").setLevel(logging.WARNING)
-    import jax
-
     from compose_jax import train
 
     use_compile_cache()
@@ -88,14 +95,15 @@ def main(argv):
     except train.ConfigError as err:
         _fail(str(err))
     train.initialize_distributed(_COORD.value, _NPROC.value, _PID.value)
-    logging.getLogger("compose_jax").info(
-        "jax %s, %d process(es), devices: %s", jax.__version__, jax.process_count(), jax.devices()
-    )
     try:
-        train.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
-    except train.ConfigError as err:
+        train.train_and_evaluate(_CONFIG.value, _WORKDIR.value, break_lock=_BREAK_LOCK.value)
+    except (train.ConfigError, train.WorkdirLockedError) as err:
         _fail(str(err))
-    except (train.NonFiniteLossError, train.CorruptCheckpointError) as err:
+    except (
+        train.NonFiniteLossError,
+        train.CorruptCheckpointError,
+        train.CheckpointWriteError,
+    ) as err:
         logging.error("%s", err)
         return 1
     return 0

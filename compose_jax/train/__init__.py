@@ -11,12 +11,13 @@ Modules (one-way: config -> data/optim/state/objective -> step -> loop -> traine
   step       the jitted, sharded train and eval steps
   loop       the resumable loop (signals, validation, checkpoints)
   metrics    metrics.jsonl, config.json, the training-curve PNG
+  lock       one trainer per workdir (`WorkdirLock`, `WorkdirLockedError`)
   trainer    `train_and_evaluate`, `restore_run` / `load_model`, `check_run`, `build_trainer`
 
 The names below are the public API; configs and applications import them from here.
 """
 
-from compose_jax.checkpoint import CorruptCheckpointError
+from compose_jax.checkpoint import CheckpointWriteError, CorruptCheckpointError
 from compose_jax.train.config import (
     LOSS_DEFAULTS,
     VARIANTS,
@@ -29,6 +30,7 @@ from compose_jax.train.config import (
     validate_config,
 )
 from compose_jax.train.data import make_dataset, make_iterators
+from compose_jax.train.lock import WorkdirLock, WorkdirLockedError
 from compose_jax.train.loop import NonFiniteLossError, run_training
 from compose_jax.train.metrics import MetricsWriter, plot_curves, read_metrics
 from compose_jax.train.objective import loss_kwargs
@@ -48,12 +50,15 @@ from compose_jax.train.trainer import (
 __all__ = [
     "LOSS_DEFAULTS",
     "VARIANTS",
+    "CheckpointWriteError",
     "ConfigError",
     "CorruptCheckpointError",
     "MetricsWriter",
     "NonFiniteLossError",
     "TrainState",
     "Trainer",
+    "WorkdirLock",
+    "WorkdirLockedError",
     "apply_variants",
     "base_config",
     "build_trainer",

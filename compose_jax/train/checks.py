@@ -6,15 +6,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 
 import ml_collections
 
-from compose_jax.checkpoint import checkpoint_dir
+from compose_jax.checkpoint import checkpoint_dir, stored_config
 from compose_jax.models import ComPoseConfig, canonical_image_encoder
 from compose_jax.train.config import ConfigError, upgrade_config_dict, validate_config
 
 __all__ = ["check_run"]
+
+log = logging.getLogger("compose_jax.train")
 
 
 def _json_config(config: ml_collections.ConfigDict) -> dict:
@@ -93,32 +96,69 @@ def _canonical_model(model: dict) -> dict:
     return out
 
 
+def _saved_config(workdir: str) -> tuple[dict, str | None] | None:
+    """The config of the run already in `workdir`, upgraded, and where it came from: None for
+    config.json; "checkpoint step N" when config.json is missing or unreadable and the newest
+    checkpoint's own config item is used instead. None when the workdir holds no run."""
+    path = os.path.join(workdir, "config.json")
+    error = None
+    if os.path.exists(path):
+        try:
+            with open(path) as f:
+                return upgrade_config_dict(json.load(f)), None
+        except (OSError, ValueError, AttributeError) as err:
+            error = " ".join(str(err).split()) or type(err).__name__
+    found = stored_config(checkpoint_dir(workdir))
+    if found is None:
+        if error is not None:
+            raise ConfigError(
+                f"{path} is unreadable ({error}) and no checkpoint in {checkpoint_dir(workdir)} "
+                "holds a readable config: repair config.json, delete it to start a new run "
+                "here, or use another --workdir"
+            )
+        return None
+    step, stored = found
+    if error is not None:
+        log.warning(
+            "%s is unreadable (%s); the checkpoints still hold the run's config: comparing with "
+            "that of checkpoint step %d and resuming (config.json is rewritten once it restores)",
+            path,
+            error,
+            step,
+        )
+    return upgrade_config_dict(stored), f"checkpoint step {step}"
+
+
 def _check_same_model(config_dict: dict, workdir: str) -> None:
     """A workdir holds one network: a changed model (or optimiser-state layout) is an error, and
-    so are DINOv2 weights other than those the run was trained with (sha256)."""
-    path = os.path.join(workdir, "config.json")
-    if not os.path.exists(path):
+    so are DINOv2 weights other than those the run was trained with (sha256). The run's network
+    is config.json's, or the newest checkpoint's when config.json is missing or unreadable."""
+    found = _saved_config(workdir)
+    if found is None:
         return
-    try:
-        with open(path) as f:
-            saved = upgrade_config_dict(json.load(f))
-    except (OSError, ValueError) as err:
-        raise ConfigError(f"{path} is unreadable ({err}); use another --workdir") from err
+    saved, source = found
     old, new = _canonical_model(saved.get("model", {})), _canonical_model(config_dict["model"])
     # a field the saved run did not know yet (or one since removed) counts at its default
     defaults = _canonical_model(json.loads(json.dumps(dataclasses.asdict(ComPoseConfig()))))
+
+    def change(name, was, now):
+        if source is None:
+            return f"{name}: {was!r} -> {now!r}"
+        return f"{name}: {was!r} in {source}, {now!r} requested"
+
     diff = [
-        f"model.{k}: {old.get(k, defaults.get(k))!r} -> {new.get(k, defaults.get(k))!r}"
+        change(f"model.{k}", old.get(k, defaults.get(k)), new.get(k, defaults.get(k)))
         for k in sorted(set(old) | set(new))
         if old.get(k, defaults.get(k)) != new.get(k, defaults.get(k))
     ]
     o_old, o_new = _optim_structure(saved.get("optim", {})), _optim_structure(config_dict["optim"])
-    diff += [f"optim {k}: {o_old[k]} -> {o_new[k]}" for k in o_old if o_old[k] != o_new[k]]
+    diff += [change(f"optim {k}", o_old[k], o_new[k]) for k in o_old if o_old[k] != o_new[k]]
     if diff:
         shown = ", ".join(diff[:4]) + (f" and {len(diff) - 4} more" if len(diff) > 4 else "")
+        where = "config.json" if source is None else f"the config stored in {source}"
         raise ConfigError(
             f"workdir {workdir!r} holds a run of a different network ({shown}); "
-            "use a new --workdir, or the settings of config.json to resume it"
+            f"use a new --workdir, or the settings of {where} to resume it"
         )
     trained_with = saved.get("model", {}).get("dinov2_sha256") or ""
     if trained_with and _uses_dinov2(config_dict["model"]):
@@ -127,7 +167,7 @@ def _check_same_model(config_dict: dict, workdir: str) -> None:
             raise ConfigError(
                 f"workdir {workdir!r} was trained with DINOv2 weights of sha256 {trained_with}, "
                 f"but config.model.dinov2_weights={config_dict['model']['dinov2_weights']!r} has "
-                f"sha256 {sha}: point it at the file the run used (config.json)"
+                f"sha256 {sha}: point it at the file the run used ({source or 'config.json'})"
             )
 
 

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from compose_jax.checkpoint import Checkpointer
-from compose_jax.train.metrics import MetricsWriter, plot_curves
+from compose_jax.train.metrics import MetricsWriter, plot_curves, write_config_json
 from compose_jax.train.state import TrainState, state_from_tree, state_to_tree
 
 __all__ = ["NonFiniteLossError", "run_training", "stop_on_signals"]
@@ -121,7 +121,8 @@ def _host0_flag(value: bool) -> bool:
 class _Loop:
     """State of one `run_training` call: the counters, the metric window, the writers."""
 
-    def __init__(self, state, train_iter, checkpointer, workdir, num_steps, progress, restore_step):
+    def __init__(self, state, train_iter, checkpointer, workdir, num_steps, progress, restore_step,
+                 config_dict):  # fmt: skip
         target = state_to_tree(state)
         if restore_step is not None:  # an explicit step: no fallback, newer steps moved aside
             tree, data_state, _ = checkpointer.restore(target, restore_step)
@@ -145,6 +146,9 @@ class _Loop:
             )
         self.state, self.train_iter, self.checkpointer = state, train_iter, checkpointer
         self.step = self.start = int(jax.device_get(state.step))
+        # only now, with the run's checkpoint restored (a refused resume writes nothing): the
+        # record of the run, rewritten when it was missing or unreadable
+        write_config_json(config_dict, workdir)
         self.writer = MetricsWriter(workdir, resume_step=self.step)
         # a validation row at the restart step is already in metrics.jsonl: not written again
         self.val_at_start = _host0_flag(self.writer.has("val", self.step))
@@ -155,7 +159,8 @@ class _Loop:
 
     def record(self, metrics: dict, dt: float, max_streak: int) -> None:
         if self.first:  # trace + compile + first step: its time stays out of the throughput
-            self.writer.write("train", self.step, {"first_step_s": dt})
+            # its own split: the logging row of this step is ("train", step)
+            self.writer.write("startup", self.step, {"first_step_s": dt})
             self.first, self.t_window = False, time.perf_counter()
             self.window.append(dict(metrics))  # ... but its losses count in the window mean
         else:
@@ -258,7 +263,9 @@ def run_training(
     else from the newest step that reads and verifies (unreadable newer ones are moved aside as
     `<step>.corrupt`, with a warning). metrics.jsonl is cut back to the restored step, and a
     validation row already written at that step is not written again, so rows are never
-    duplicated. A window cut short by a signal is logged before the final save.
+    duplicated. A window cut short by a signal is logged before the final save. `config_dict`
+    goes to `workdir/config.json` once the restore has succeeded (a refused resume writes
+    nothing), and to every checkpoint.
 
     Returns:
       The final TrainState (at `num_steps`, or where a signal stopped it).
@@ -275,7 +282,9 @@ def run_training(
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if restore_step is not None and (int(restore_step) != restore_step or restore_step < 0):
         raise ValueError(f"restore_step must be None or an integer >= 0, got {restore_step!r}")
-    loop = _Loop(state, train_iter, checkpointer, workdir, num_steps, progress, restore_step)
+    loop = _Loop(
+        state, train_iter, checkpointer, workdir, num_steps, progress, restore_step, config_dict
+    )
     evaluate = functools.partial(loop.evaluate, eval_step, make_val_iter, place_batch, eval_batches)
     try:
         with stop_on_signals() as stop:

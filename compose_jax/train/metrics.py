@@ -1,4 +1,9 @@
-"""metrics.jsonl, config.json and the training-curve PNG (private; host 0 writes them)."""
+"""metrics.jsonl, config.json and the training-curve PNG (private; host 0 writes them).
+
+metrics.jsonl splits: "train" (a logging window's means), "val" (a validation), "startup" (the
+first step of a start or resume: `first_step_s`, trace + compile + one step). Each (split, step)
+occurs at most once.
+"""
 
 from __future__ import annotations
 
@@ -30,12 +35,15 @@ def _plain(value: Any) -> Any:
 
 
 def write_config_json(config_dict: dict, workdir: str) -> str:
-    """Write `workdir/config.json` (host 0 only); returns its path."""
+    """Write `workdir/config.json` (host 0 only; atomically: a reader or a kill never sees half a
+    file); returns its path."""
     path = os.path.join(workdir, "config.json")
     if _is_writer():
         os.makedirs(workdir, exist_ok=True)
-        with open(path, "w") as f:
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
             json.dump(config_dict, f, indent=2, sort_keys=True)
+        os.replace(tmp, path)
     return path
 
 

@@ -18,6 +18,7 @@ checkpoint's config, is checked when a run resumes or is restored.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
@@ -46,8 +47,8 @@ from compose_jax.train.config import (
     validate_config,
 )
 from compose_jax.train.data import make_iterators
-from compose_jax.train.loop import NonFiniteLossError, run_training
-from compose_jax.train.metrics import write_config_json
+from compose_jax.train.lock import WorkdirLock, WorkdirLockedError
+from compose_jax.train.loop import NonFiniteLossError, _host0_flag, run_training
 from compose_jax.train.objective import category_names, eval_fn, loss_fn, loss_kwargs
 from compose_jax.train.optim import make_optimizer_from_config
 from compose_jax.train.state import (
@@ -65,6 +66,7 @@ __all__ = [
     "NonFiniteLossError",
     "TrainState",
     "Trainer",
+    "WorkdirLockedError",
     "build_trainer",
     "check_run",
     "initialize_distributed",
@@ -159,7 +161,9 @@ def build_trainer(config: ml_collections.ConfigDict) -> Trainer:
     return Trainer(mesh, graphdef, state, train_step, eval_step, frozen)
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> TrainState:
+def train_and_evaluate(
+    config: ml_collections.ConfigDict, workdir: str, *, break_lock: bool = False
+) -> TrainState:
     """Train (or resume training) the model of `config` in `workdir`; returns the final state.
 
     Writes `workdir/config.json`, `metrics.jsonl`, `training_curves.png` (host 0) and
@@ -167,11 +171,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
     checkpoint that reads and verifies (or `config.train.restore_step`), data position included.
     Everything is validated first: on a ConfigError nothing has been created or written.
 
+    One trainer per workdir: host 0 holds `workdir/train.lock` (`WorkdirLock`, an flock the
+    kernel drops with the process) from before the first write to the end; `break_lock` takes
+    over a record left by a crashed machine on a shared filesystem (see compose_jax.train.lock).
+
     Raises:
       ConfigError: a bad config value, a workdir that is a file, a workdir trained with a
         different network, batches the devices do not divide, or a data set that cannot be
         opened.
+      WorkdirLockedError: another trainer holds the workdir (naming its host, pid and start).
       CorruptCheckpointError: no checkpoint of the workdir (or not `restore_step`) restores.
+      CheckpointWriteError: a checkpoint could not be written (e.g. a full disk).
       NonFiniteLossError: `config.train.max_nonfinite_streak` steps in a row were non-finite.
     """
     workdir = os.path.abspath(workdir)
@@ -180,40 +190,59 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
     config_dict = _json_config(config)
     t = config.train
     restore_step = int(t.get("restore_step", -1))
-    trainer = build_trainer(config)
+    with _trainer_lock(workdir, break_lock):
+        log.info("jax %s, %d process(es), devices: %s", jax.__version__, jax.process_count(),
+                 jax.devices())  # fmt: skip
+        trainer = build_trainer(config)
+        try:
+            train_iter, make_val_iter = make_iterators(config, model_config(config))
+        except (ValueError, OSError) as err:
+            raise ConfigError(f"data ({config.data.dataset}): {err}") from err
+        try:
+            with Checkpointer(
+                checkpoint_dir(workdir),
+                save_every=t.checkpoint_every,
+                keep=t.keep_checkpoints,
+            ) as ckpt:
+                return run_training(
+                    state=trainer.state,
+                    train_step=trainer.train_step,
+                    train_iter=train_iter,
+                    place_batch=functools.partial(shard_batch, mesh=trainer.mesh),
+                    workdir=workdir,
+                    num_steps=t.num_steps,
+                    checkpointer=ckpt,
+                    config_dict=config_dict,
+                    eval_step=trainer.eval_step,
+                    make_val_iter=make_val_iter,
+                    log_every=t.log_every,
+                    eval_every=t.eval_every,
+                    eval_batches=t.eval_batches,
+                    max_nonfinite_streak=t.max_nonfinite_streak,
+                    plot_every=t.plot_every,
+                    progress=t.progress,
+                    restore_step=None if restore_step < 0 else restore_step,
+                )
+        finally:
+            train_iter.close()
+
+
+@contextlib.contextmanager
+def _trainer_lock(workdir: str, break_lock: bool):
+    """Host 0 holds the workdir lock for the block; every process learns whether it got it."""
+    lock, error = None, None
+    if jax.process_index() == 0:
+        try:
+            lock = WorkdirLock(workdir, break_stale=break_lock).acquire()
+        except WorkdirLockedError as err:
+            error = err
+    if not _host0_flag(error is None):
+        raise error or WorkdirLockedError(f"workdir {workdir!r}: process 0 could not lock it")
     try:
-        train_iter, make_val_iter = make_iterators(config, model_config(config))
-    except (ValueError, OSError) as err:
-        raise ConfigError(f"data ({config.data.dataset}): {err}") from err
-    try:
-        os.makedirs(workdir, exist_ok=True)
-        write_config_json(config_dict, workdir)
-        with Checkpointer(
-            checkpoint_dir(workdir),
-            save_every=t.checkpoint_every,
-            keep=t.keep_checkpoints,
-        ) as ckpt:
-            return run_training(
-                state=trainer.state,
-                train_step=trainer.train_step,
-                train_iter=train_iter,
-                place_batch=functools.partial(shard_batch, mesh=trainer.mesh),
-                workdir=workdir,
-                num_steps=t.num_steps,
-                checkpointer=ckpt,
-                config_dict=config_dict,
-                eval_step=trainer.eval_step,
-                make_val_iter=make_val_iter,
-                log_every=t.log_every,
-                eval_every=t.eval_every,
-                eval_batches=t.eval_batches,
-                max_nonfinite_streak=t.max_nonfinite_streak,
-                plot_every=t.plot_every,
-                progress=t.progress,
-                restore_step=None if restore_step < 0 else restore_step,
-            )
+        yield lock
     finally:
-        train_iter.close()
+        if lock is not None:
+            lock.release()
 
 
 def _run_config(stored: dict) -> ml_collections.ConfigDict:

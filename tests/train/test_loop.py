@@ -61,6 +61,7 @@ def train(
     max_abs_param=None,
     restore_step=None,
     die_at=None,
+    log_every=3,
 ):
     mesh = make_mesh(n_dev)
     if schedule is None:
@@ -87,7 +88,7 @@ def train(
             make_val_iter=lambda: SyntheticIterator(B, seed=99),
             eval_batches=2,
             eval_every=eval_every,
-            log_every=3,
+            log_every=log_every,
             max_nonfinite_streak=streak,
             plot_every=1,
             progress=False,
@@ -150,7 +151,7 @@ def test_logs_plots_and_retention(tmp_path):
     } <= set(tr[0])
     assert [r["step"] for r in val] == [0, 6, 12] and val[0]["examples"] == 2 * B
     assert val[0]["loss"] > val[-1]["loss"]
-    assert "first_step_s" in [r for r in rows if r["split"] == "train"][0]
+    assert "first_step_s" in [r for r in rows if r["split"] == "startup"][0]
     png = open(os.path.join(wd, "training_curves.png"), "rb").read(8)
     assert png.startswith(b"\x89PNG")
     # the loss-terms panel holds the loss terms only, not the loader's counters or timings
