@@ -12,34 +12,42 @@ import numpy as np
 from compose_jax.data._constants import CATEGORIES
 
 
-def check_class_ids(ids, names, source, key="class_ids"):
-    """(n,) int64 1-based class ids after checking each is an integer in ``1..len(names)``.
+def check_class_ids(ids, names, source, key="class_ids", *, first=1):
+    """(n,) int64 class ids after checking each is an integer in ``first..first+len(names)-1``.
 
     Args:
-      ids: (n,) class ids as stored in the file (1-based: NOCS 1..6, HouseCat6D 1..10).
-      names: the category names, index = id - 1 (``CATEGORIES`` / ``HOUSECAT_CATEGORIES``).
-      source: the file, for the message; key: the label key.
+      ids: (n,) class ids as stored in the file (1-based: NOCS 1..6, HouseCat6D 1..10; the
+        shards' ``category.npy`` is 0-based, ``first=0``).
+      names: the category names, index = id - first (``CATEGORIES`` / ``HOUSECAT_CATEGORIES``).
+      source: the file, for the message; key: the label key. Errors also name the row.
     """
     arr = np.asarray(ids)
+    last = first + len(names) - 1
     valid = (
-        f"the valid range is 1..{len(names)} (1-based: 1 = {names[0]}, {len(names)} = {names[-1]})"
+        f"the valid range is {first}..{last} ({first}-based: {first} = {names[0]}, "
+        f"{last} = {names[-1]})"
     )
     if arr.ndim != 1:
         raise ValueError(f"{source}: {key}: expected (n,) class ids, got shape {arr.shape}")
     if arr.dtype.kind == "f" and arr.size:
         integral = np.isfinite(arr) & (arr == np.round(arr))
         if not integral.all():
-            bad = arr[~integral][:1].tolist()[0]
-            raise ValueError(f"{source}: {key}: class id {bad!r} is not an integer; {valid}")
+            row = int(np.flatnonzero(~integral)[0])
+            raise ValueError(
+                f"{source}: {key}: class id {arr[row].item()!r} (row {row}) is not an integer; "
+                f"{valid}"
+            )
     elif arr.dtype.kind not in "iuf":
         bad = arr.reshape(-1)[:1].tolist()[0] if arr.size else arr.dtype
         raise ValueError(f"{source}: {key}: class id {bad!r} is not an integer; {valid}")
     out = arr.astype(np.int64)
-    bad = out[(out < 1) | (out > len(names))]
-    if bad.size:
+    wrong = (out < first) | (out > last)
+    if wrong.any():
+        bad, rows = out[wrong], np.flatnonzero(wrong)
+        s = "s" if bad.size > 1 else ""
         raise ValueError(
-            f"{source}: {key}: class id{'s' if bad.size > 1 else ''} {bad.tolist()} out of "
-            f"range; {valid}"
+            f"{source}: {key}: class id{s} {bad.tolist()} out of range (row{s} "
+            f"{rows[:8].tolist()}); {valid}"
         )
     return out
 
@@ -55,9 +63,31 @@ def check_finite(values, source, key, *, positive=False):
         where = np.argwhere(bad)[:4].tolist()
         raise ValueError(
             f"{source}: {key}: non-finite value {arr[bad][0]} at index {where} (shape {arr.shape})"
+            + (f" (row {where[0][0]})" if arr.ndim > 1 else "")
         )
     if positive and (arr <= 0).any():
-        raise ValueError(f"{source}: {key}: expected values > 0, got {arr[arr <= 0][0]}")
+        where = np.argwhere(arr <= 0)[:4].tolist()
+        raise ValueError(
+            f"{source}: {key}: expected values > 0, got {arr[arr <= 0][0]} at index {where}"
+        )
+    return arr
+
+
+def check_rotations(rotations, source, key="rotation", *, atol=1e-3):
+    """``rotations`` (n, 3, 3) as float64 after checking each is finite and a proper rotation:
+    orthonormal (R Rᵀ = I within ``atol``) with det +1; errors name the file, key and row."""
+    arr = check_finite(rotations, source, key)
+    if arr.ndim != 3 or arr.shape[1:] != (3, 3):
+        raise ValueError(f"{source}: {key}: expected (n, 3, 3) rotations, got shape {arr.shape}")
+    gram = np.abs(arr @ np.swapaxes(arr, 1, 2) - np.eye(3)).max(axis=(1, 2), initial=0.0)
+    det = np.linalg.det(arr) if len(arr) else np.zeros(0)
+    bad = np.flatnonzero((gram > atol) | (det < 0))
+    if bad.size:
+        row = int(bad[0])
+        raise ValueError(
+            f"{source}: {key}: row {row} is not a rotation (max |R Rᵀ - I| = {gram[row]:.3g}, "
+            f"det {det[row]:.3g}; rows {bad[:8].tolist()})"
+        )
     return arr
 
 

@@ -2,8 +2,10 @@
 
 Layout: ``<out>/index.json`` (shard sizes, skipped count, the generating dataset's settings) and
 ``<out>/shard_<i:05d>/<key>.npy`` per batch-table key (plus ``frame_index``), read back with
-memory maps so random access is cheap. Samples are stored un-augmented; ``ShardDataset`` applies
-augmentation at load time from ``default_rng([seed, 6, index, epoch])``.
+memory maps so random access is cheap. Values are checked when a shard is written and again when
+it is opened (``check_values``: finite floats, categories 0..5, proper rotations, scales > 0),
+with a ValueError naming the file, the field and the row. Samples are stored un-augmented;
+``ShardDataset`` applies augmentation at load time from ``default_rng([seed, 6, index, epoch])``.
 """
 
 import concurrent.futures
@@ -14,8 +16,9 @@ import os
 
 import numpy as np
 
-from compose_jax.data._constants import BATCH_KEYS
+from compose_jax.data._constants import BATCH_KEYS, CATEGORIES
 from compose_jax.data.augment import augment_sample
+from compose_jax.data.label_check import check_class_ids, check_finite, check_rotations
 
 _FORMAT = "compose_jax.shards.v1"
 # per-sample shapes of the stored arrays (after the leading sample axis); letters are sizes that
@@ -39,6 +42,23 @@ _SAMPLE_SHAPES = {
 _SETTINGS = {"N": "num_points", "P": "num_model_points", "S": "crop_size"}
 
 
+def check_values(arrays, folder):
+    """Raise ValueError naming the file, the field and the row of a bad value in a shard's
+    arrays (``{key: (n, ...) array}``, stored or about to be): a non-finite float anywhere, a
+    category outside 0..5, a rotation that is not one (orthonormal, det +1), a scale <= 0. The
+    checks are the dataset readers' (``label_check``)."""
+    for key in sorted(arrays):
+        arr, path = arrays[key], os.path.join(folder, key + ".npy")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            check_finite(arr, path, key)  # raises, naming the index and row
+        if key == "category":
+            check_class_ids(np.asarray(arr).reshape(-1), CATEGORIES, path, key, first=0)
+        elif key == "rotation":
+            check_rotations(arr, path, key)
+        elif key == "scale":
+            check_finite(arr, path, key, positive=True)
+
+
 def _generate(dataset, start, stop, path):
     samples, frame_of, skipped = [], [], 0
     for i in range(start, stop):
@@ -48,9 +68,11 @@ def _generate(dataset, start, stop, path):
         skipped += k
     os.makedirs(path, exist_ok=True)
     if samples:
-        for key in samples[0]:
-            np.save(os.path.join(path, f"{key}.npy"), np.stack([s[key] for s in samples]))
-        np.save(os.path.join(path, "frame_index.npy"), np.asarray(frame_of, np.int64))
+        arrays = {key: np.stack([s[key] for s in samples]) for key in samples[0]}
+        arrays["frame_index"] = np.asarray(frame_of, np.int64)
+        check_values(arrays, path)  # nothing of a bad shard is written
+        for key, arr in arrays.items():
+            np.save(os.path.join(path, f"{key}.npy"), arr)
     return len(samples), skipped
 
 
@@ -173,6 +195,7 @@ class ShardDataset:
                     )
             arrays = {n: _load(os.path.join(folder, n + ".npy")) for n in names}
             self._check(arrays, folder, n)
+            check_values(arrays, folder)
             self._maps[shard] = arrays
         return self._maps[shard]
 
