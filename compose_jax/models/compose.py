@@ -154,7 +154,24 @@ class ComPose(nnx.Module):
         with _matmul.matmul_dtype(cfg.matmul_dtype):
             return self._forward(points, category, rgb, choose, image_features)
 
-    def _forward(self, points, category, rgb, choose, image_features):
+    def complete(self, points, *, rgb=None, choose=None, image_features=None):
+        """The network's front alone (no NOCS, no pose): the completion of ``points``.
+
+        The completion stage of the two-stage completion-then-pose pipeline (models/two_stage.py)
+        runs this; ``__call__`` runs it and then the pose branch.
+
+        The arguments (``points``, ``rgb``, ``choose``, ``image_features``) are those of
+        ``__call__``.
+
+        Returns:
+          (centroid (B, 3), pc (B, N, 3) centred input, features F_P (B, N, D), Completion in the
+          centred frame).
+        """
+        _check_inputs(self.config, points, None, rgb, choose, image_features)
+        with _matmul.matmul_dtype(self.config.matmul_dtype):
+            return self._complete(points, rgb, choose, image_features)
+
+    def _complete(self, points, rgb, choose, image_features):
         cfg = self.config
         centroid = jnp.mean(points, axis=1)
         pc = points - centroid[:, None, :]
@@ -175,6 +192,11 @@ class ComPose(nnx.Module):
             f_global = jnp.max(feats, axis=1)
         with jax.named_scope("completion"):
             comp = self.completion(pc, feats, f_global)
+        return centroid, pc, feats, comp
+
+    def _forward(self, points, category, rgb, choose, image_features):
+        cfg = self.config
+        centroid, pc, feats, comp = self._complete(points, rgb, choose, image_features)
         f_geo = comp.f_kpt
         if self.relation is not None:
             with jax.named_scope("relation"):
@@ -241,9 +263,10 @@ def _check_inputs(cfg, points, category, rgb, choose, image_features):
         raise ValueError(f"points must be (B, N, 3), got {points.shape}")
     if points.shape[1] != cfg.num_points:
         raise ValueError(f"points has N={points.shape[1]}, config.num_points={cfg.num_points}")
-    if category.shape != points.shape[:1]:
-        raise ValueError(f"category must be (B,) = {points.shape[:1]}, got {category.shape}")
-    check_category_ids(category, cfg.num_categories)
+    if category is not None:  # None: the completion alone (`ComPose.complete`)
+        if category.shape != points.shape[:1]:
+            raise ValueError(f"category must be (B,) = {points.shape[:1]}, got {category.shape}")
+        check_category_ids(category, cfg.num_categories)
     if not cfg.use_rgb:
         if rgb is not None or image_features is not None:
             raise ValueError("rgb/image_features given to a depth-only model (use_rgb=False)")

@@ -20,17 +20,21 @@ from flax import nnx
 from compose_jax.models.agpose import AgPose, AgPoseConfig
 from compose_jax.models.compose import ComPose, ComPoseOutput
 from compose_jax.models.config import ComPoseConfig
+from compose_jax.models.two_stage import TwoStage, TwoStageConfig
 
 
 def create_model(config: ComPoseConfig | AgPoseConfig, rngs: nnx.Rngs | int = 0) -> nnx.Module:
-    """A freshly initialised ``ComPose`` (or ``AgPose`` for an ``AgPoseConfig``); ``rngs`` may
-    be an ``nnx.Rngs`` or an int seed."""
-    if not isinstance(config, ComPoseConfig | AgPoseConfig):
+    """A freshly initialised ``ComPose`` (or ``AgPose`` for an ``AgPoseConfig``, ``TwoStage``
+    for a ``TwoStageConfig``); ``rngs`` may be an ``nnx.Rngs`` or an int seed."""
+    if not isinstance(config, ComPoseConfig | AgPoseConfig | TwoStageConfig):
         raise ValueError(
-            f"config must be a ComPoseConfig or AgPoseConfig, got {type(config).__name__}"
+            "config must be a ComPoseConfig, AgPoseConfig or TwoStageConfig, got "
+            f"{type(config).__name__}"
         )
     if isinstance(rngs, int):
         rngs = nnx.Rngs(rngs)
+    if isinstance(config, TwoStageConfig):
+        return TwoStage(config, rngs=rngs)
     return (
         AgPose(config, rngs=rngs)
         if isinstance(config, AgPoseConfig)
@@ -51,7 +55,7 @@ def apply(model: ComPose, batch: Mapping[str, jax.Array], *, key: jax.Array | No
     train/eval mode is the caller's. ``key``: the random key of an ``AgPose`` training forward
     (its in-network augmentation); ComPose draws nothing and ignores it. Returns the network's
     output (``ComPoseOutput`` or ``AgPoseOutput``)."""
-    if isinstance(model, AgPose):
+    if isinstance(model, AgPose | TwoStage):  # both draw AG-Pose's training augmentation
         return model(
             batch["points"],
             batch["category"],
