@@ -161,20 +161,22 @@ def _decompresses(path):
 
 
 def test_truncated_compile_cache_entry_is_replaced_not_recompiled_forever(tmp_path):
-    (entry,) = _compile(tmp_path, "jax")
-    size = entry.stat().st_size
-    entry.write_bytes(entry.read_bytes()[: size // 2])  # a write cut by a full disk
+    entries = _compile(tmp_path, "jax")
+    sizes = {e: e.stat().st_size for e in entries}
+    assert entries and all(_decompresses(e) for e in entries)
     old = time.time() - 60
-    os.utime(entry, (old, old))
-    # what JAX 0.10.2 does by itself: the short entry fails to read, the function is compiled
-    # again, and the entry is not rewritten (put() skips an existing key) -- every run recompiles
-    _compile(tmp_path, "jax")
-    assert entry.stat().st_size == size // 2 and not _decompresses(entry)
-    # the project's cache set-up removes it first, so this compilation writes it again
-    assert _compile(tmp_path, "project") == [entry]
-    assert entry.stat().st_size == size and _decompresses(entry)
-    assert drop_broken_cache_entries(str(tmp_path)) == []  # and a good entry stays
-    assert entry.exists()
+    for entry, size in sizes.items():  # writes cut by a full disk
+        entry.write_bytes(entry.read_bytes()[: size // 2])
+        os.utime(entry, (old, old))
+    # what JAX 0.10.2 does by itself: a short entry fails to read, the function is compiled
+    # again, and the entry is not rewritten (put() skips an existing key): every run recompiles
+    assert _compile(tmp_path, "jax") == entries
+    assert all(e.stat().st_size == sizes[e] // 2 and not _decompresses(e) for e in entries)
+    # the project's cache set-up removes them first, so this compilation writes them again
+    assert _compile(tmp_path, "project") == entries
+    assert all(e.stat().st_size == sizes[e] and _decompresses(e) for e in entries)
+    assert drop_broken_cache_entries(str(tmp_path)) == []  # and good entries stay
+    assert all(e.exists() for e in entries)
 
 
 def test_cache_check_leaves_young_entries_and_missing_folders_alone(tmp_path):
