@@ -7,10 +7,12 @@ machine on a shared filesystem once its heartbeat is stale (docs/reliability.md)
 --coordinator_address=HOST0:PORT --num_processes=N --process_id=I (or in a SLURM / MPI job).
 """
 
+import errno
 import functools
 import logging
 import os
 import re
+import shutil
 import sys
 
 from absl import app, flags
@@ -106,7 +108,28 @@ def main(argv):
     ) as err:
         logging.error("%s", err)
         return 1
+    except OSError as err:
+        if err.errno not in _WRITE_ERRNOS:
+            raise
+        logging.error("%s", _write_error(err, _WORKDIR.value))  # metrics.jsonl, config.json, PNG
+        return 1
     return 0
+
+
+# a full disk or quota, a file-size limit, a read-only or forbidden folder
+_WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM)
+
+
+def _write_error(err: OSError, workdir: str) -> str:
+    """One line for a run file that could not be written: the path, the cause, the free space."""
+    try:
+        free = f"{shutil.disk_usage(workdir).free / 2**30:.2f} GiB free there"
+    except OSError:
+        free = "free space unknown"
+    return (
+        f"cannot write {err.filename or workdir}: {err.strerror} ({free}); the checkpoints on "
+        "disk are complete: free some space and rerun the same command to resume"
+    )
 
 
 def run() -> None:
