@@ -85,13 +85,18 @@ class GafaBlock(nnx.Module):
     def __init__(self, config, k: int, *, rngs: nnx.Rngs):
         d, m = config.feature_dim, config.bn_momentum
         self.k, self.tau = int(k), float(config.gafa_tau)
-        self.fc_in = SharedMLP(d, (d,), bn_momentum=m, use_bias=True, rngs=rngs)
+        # two-pass BatchNorm variance, as PyTorch (SharedMLP fast_variance)
+        self.fc_in = SharedMLP(
+            d, (d,), bn_momentum=m, use_bias=True, fast_variance=False, rngs=rngs
+        )
         self.fc_in_out = nnx.Linear(d, d, rngs=rngs)
         self.fc_delta = _xyz_mlp(d, (64, d), rngs)
         self.fc_delta_1 = MLP(2 * d, (d, d), rngs=rngs)
         self.fc_delta_l = _xyz_mlp(d, (64, d), rngs)
         self.fc_delta_abs = _xyz_mlp(d, (64, d), rngs)
-        self.fuse_mlp = SharedMLP(3 * d, (d, d), bn_momentum=m, use_bias=True, rngs=rngs)
+        self.fuse_mlp = SharedMLP(
+            3 * d, (d, d), bn_momentum=m, use_bias=True, fast_variance=False, rngs=rngs
+        )
         self.out_mlp = MLP(d, (d, d), rngs=rngs)
 
     def __call__(self, x, kpt, points, point_features, knn_idx):
@@ -159,6 +164,7 @@ class NocsPredictor(nnx.Module):
             bn_momentum=config.bn_momentum,
             use_bias=True,
             final_activation=False,
+            fast_variance=False,
             rngs=rngs,
         )
         self.blocks = nnx.List(

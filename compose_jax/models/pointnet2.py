@@ -71,7 +71,7 @@ batch_norm_relu.defvjp(_bn_relu_fwd, _bn_relu_bwd)
 def _bn_relu(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
     """relu(norm(z)) for 2-D z; in training mode through ``batch_norm_relu`` with nnx.BatchNorm's
     running-average update."""
-    if norm.use_running_average:
+    if norm.use_running_average or not norm.use_fast_variance:
         return jax.nn.relu(norm(z))
     y, mean, var = batch_norm_relu(z, norm.scale[...], norm.bias[...], norm.epsilon)
     m = norm.momentum
@@ -85,6 +85,9 @@ class SharedMLP(nnx.Module):
 
     ``use_bias`` / ``final_activation=False`` give the Conv1d(bias) -> BN -> ReLU stacks of
     AG-Pose's GAFA and NOCS MLPs, whose last BN has no ReLU after it (models/agpose_modules.py).
+    ``fast_variance=False``: training-mode statistics with the two-pass variance E[(z - mean)^2]
+    as PyTorch computes it (through ``nnx.BatchNorm``), instead of the one-pass E[z^2] - E[z]^2
+    of ``batch_norm_relu``, which loses float32 digits when |mean| >> std.
     """
 
     def __init__(
@@ -95,6 +98,7 @@ class SharedMLP(nnx.Module):
         bn_momentum: float,
         use_bias: bool = False,
         final_activation: bool = True,
+        fast_variance: bool = True,
         rngs: nnx.Rngs,
     ):
         dims = (in_features, *widths)
@@ -106,7 +110,16 @@ class SharedMLP(nnx.Module):
             ]
         )
         self.norms = nnx.List(
-            [nnx.BatchNorm(b, momentum=bn_momentum, epsilon=1e-5, rngs=rngs) for b in widths]
+            [
+                nnx.BatchNorm(
+                    b,
+                    momentum=bn_momentum,
+                    epsilon=1e-5,
+                    use_fast_variance=fast_variance,
+                    rngs=rngs,
+                )
+                for b in widths
+            ]
         )
         self.use_bias = use_bias
         self.final_activation = final_activation

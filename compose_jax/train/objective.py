@@ -12,15 +12,27 @@ import ml_collections
 
 from compose_jax import ops
 from compose_jax.diagnose import rotation_error_deg
-from compose_jax.losses import LossWeights, compose_loss
-from compose_jax.models import ComPoseConfig, apply
+from compose_jax.losses import LossWeights, agpose_loss, compose_loss
+from compose_jax.losses.two_stage import two_stage_loss
+from compose_jax.models import AgPoseConfig, AgPoseOutput, ComPoseConfig, apply
+from compose_jax.models.two_stage import TwoStageConfig, TwoStageOutput
 from compose_jax.train.config import LOSS_DEFAULTS
 
-__all__ = ["category_names", "eval_fn", "loss_fn", "loss_kwargs"]
+__all__ = ["agpose_loss_kwargs", "category_names", "eval_fn", "loss_fn", "loss_kwargs", "objective"]
 
 
-def loss_kwargs(model: ComPoseConfig, loss: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Keyword arguments of `compose_loss` for a network and the run's loss settings.
+def agpose_loss_kwargs() -> dict[str, Any]:
+    """Keyword arguments of `losses.agpose_loss`: the public REAL275 config (camera_real.yaml:
+    weights 0.3 / 2 / 2 / 10 / 15 / 1, th 0.01, obj_aware with outlier_th 0.1; docs/agpose.md).
+    The run's `config.loss` section (ComPose's weights) does not apply to AG-Pose."""
+    return {"obj_aware": True, "diversity_threshold": 0.01, "outlier_threshold": 0.1}
+
+
+def loss_kwargs(
+    model: ComPoseConfig | AgPoseConfig, loss: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Keyword arguments of `compose_loss` for a network and the run's loss settings
+    (`agpose_loss_kwargs()` for an AgPoseConfig).
 
     Args:
       model: the ComPoseConfig; its ablation switches change the objective: PoinTr/AdaPoinTr drop
@@ -29,6 +41,12 @@ def loss_kwargs(model: ComPoseConfig, loss: Mapping[str, Any] | None = None) -> 
       loss: `config.loss` (weights (com, score, corr, geo), squared_chamfer, chamfer_factor,
         score_temperature); missing keys take `LOSS_DEFAULTS`.
     """
+    if isinstance(model, AgPoseConfig):
+        return agpose_loss_kwargs()
+    if isinstance(model, TwoStageConfig):  # the completion's L_com / L_score + AG-Pose's
+        kw = loss_kwargs(model.completion, loss)
+        kw.pop("completion_target")
+        return kw | {"joint": model.mode == "joint", "agpose_kwargs": agpose_loss_kwargs()}
     if not isinstance(model, ComPoseConfig):
         raise ValueError(f"model must be a ComPoseConfig, got {type(model).__name__}")
     settings = dict(LOSS_DEFAULTS)
@@ -52,10 +70,21 @@ def loss_kwargs(model: ComPoseConfig, loss: Mapping[str, Any] | None = None) -> 
     }
 
 
+def objective(output, batch, kwargs):
+    """(per-example total (B,), terms) of the network's own loss: `agpose_loss` for an
+    `AgPoseOutput`, `compose_loss` otherwise."""
+    if isinstance(output, AgPoseOutput):
+        return agpose_loss(output, batch, **kwargs)
+    if isinstance(output, TwoStageOutput):
+        return two_stage_loss(output, batch, **kwargs)
+    return compose_loss(output, batch, **kwargs)
+
+
 def loss_fn(model, batch, key, *, kwargs):
-    """The train step's loss: (per-example total (B,), terms) of `compose_loss`."""
-    del key  # ComPose draws no randomness in training (no dropout; FPS starts at index 0)
-    return compose_loss(apply(model, batch), batch, **kwargs)
+    """The train step's loss: (per-example total (B,), terms) of the network's objective.
+    ComPose draws no randomness (no dropout; FPS starts at index 0); AG-Pose draws its
+    in-network augmentation from `key`."""
+    return objective(apply(model, batch, key=key), batch, kwargs)
 
 
 # per-category validation rows: "<metric>/<category>", averaged over "n/<category>" examples
@@ -68,7 +97,7 @@ def eval_fn(model, batch, *, kwargs, symmetric, category_names=()):
     and that category's indicator ("n/mug"), which `compose_jax.train.loop._validate` turns into means over
     the category's examples."""
     out = apply(model, batch)
-    total, terms = compose_loss(out, batch, **kwargs)
+    total, terms = objective(out, batch, kwargs)
     cat = batch["category"]
     rot_deg = rotation_error_deg(
         out.rotation, batch["rotation"], cat, batch.get("handle_visible"), symmetric
