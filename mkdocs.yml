@@ -57,6 +57,7 @@ nav:
       - NOCS evaluation semantics: nocs_eval.md
       - Geometric ops: ops.md
       - Performance: performance.md
+      - Reliability: reliability.md
   - Design:
       - Architecture and design notes: architecture.md
       - DINOv2: dinov2.md

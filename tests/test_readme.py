@@ -24,3 +24,17 @@ def test_ci_runs_the_readme_test_command():
     test_cmd = _readme_commands()[1].split("&&")[-1].strip()
     ci = (ROOT / ".ci" / "run").read_text()
     assert test_cmd in ci.splitlines(), (test_cmd, ci)
+
+
+def test_readme_is_a_short_front_page():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 300, f"README.md has {len(lines)} lines; details belong in docs/"
+
+
+def test_readme_links_point_at_files_of_the_checkout():
+    text = (ROOT / "README.md").read_text()
+    targets = re.findall(r"\]\(([^)\s]+)\)", text)
+    assert targets, "the README links its docs pages"
+    missing = [t for t in targets
+               if "://" not in t and not (ROOT / t.split("#")[0]).exists()]  # fmt: skip
+    assert not missing, missing
