@@ -4,7 +4,8 @@
 bin/evaluate --results DIR [--preset dpdn|nocs2019|spd|housecat6d] [--iou legacy|aabb]
              [--tie_order numpy|stable] [--json FILE] [--plot FILE.png]
 bin/evaluate --workdir runs/demo [--config configs/default.py] [--checkpoint STEP]
-             [--num_frames 100] [--occlusion 0.25] [--out_dir DIR] [--speed]
+             [--num_frames 100] [--occlusion 0.25] [--split test|clutter] [--out_dir DIR]
+             [--speed]
 ```
 """
 
@@ -23,7 +24,7 @@ from compose_jax.cli import use_compile_cache
 def _define_flags() -> None:
     """This command's flags, defined on first call (see `compose_jax.cli`)."""
     global _RESULTS, _CONFIG, _WORKDIR, _STEP, _OUT, _FRAMES, _OCC, _BATCH
-    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT
+    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT, _SPLIT
     _RESULTS = flags.DEFINE_string("results", None, "folder of per-image result pickles (*.pkl)")
     _CONFIG = config_flags.DEFINE_config_file(
         "config", None, "run config whose data section picks the test set"
@@ -33,6 +34,9 @@ def _define_flags() -> None:
     _OUT = flags.DEFINE_string("out_dir", None, "output folder (default: WORKDIR/eval_STEP)")
     _FRAMES = flags.DEFINE_integer("num_frames", 100, "test frames (procedural) / cap (real data)")
     _OCC = flags.DEFINE_float("occlusion", 0.25, "OccAug fraction of the second pass; 0 skips it")
+    _SPLIT = flags.DEFINE_enum(
+        "split", "test", ["test", "clutter"], "test split; clutter: the harder procedural one"
+    )
     _BATCH = flags.DEFINE_integer("batch_size", 8, "inference batch")
     _EXAMPLES = flags.DEFINE_integer("examples", 4, "instances in the example sheet")
     _SPEED = flags.DEFINE_bool("speed", False, "also time the network at batch 1 and --batch_size")
@@ -88,6 +92,7 @@ def main(argv):
             out_dir=_OUT.value,
             num_frames=_FRAMES.value,
             occlusion=_OCC.value,
+            split=_SPLIT.value,
             batch_size=_BATCH.value,
             num_examples=_EXAMPLES.value,
             speed=_SPEED.value,

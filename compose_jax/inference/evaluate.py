@@ -23,7 +23,7 @@ from compose_jax.evaluators.tables import (
     completion_table_markdown,
     nocs_table_markdown,
 )
-from compose_jax.inference.frames import Frame, make_frames, sim_rt
+from compose_jax.inference.frames import TEST_SPLITS, Frame, make_frames, sim_rt
 
 log = logging.getLogger("compose_jax.inference")
 
@@ -115,7 +115,7 @@ def evaluate_checkpoint(
     workdir: str, *, config=None, step: int | None = None, out_dir: str | None = None,
     num_frames: int = 100, occlusion: float = 0.25, preset: str | None = None,
     iou_mode: str = "legacy", tie_order: str = "stable", batch_size: int = 8,
-    num_examples: int = 4, speed: bool = False, progress: bool = True,
+    num_examples: int = 4, speed: bool = False, progress: bool = True, split: str = "test",
 ) -> dict[str, Any]:  # fmt: skip
     """Evaluates the checkpoint of `workdir` and writes everything to `out_dir`.
 
@@ -126,6 +126,8 @@ def evaluate_checkpoint(
       out_dir: default `workdir/eval_<step>`.
       num_frames: test frames (procedural; a cap for the real datasets).
       occlusion: OccAug mask fraction for the second pass (the paper: 0.25); 0 skips it.
+      split: "test", or "clutter" (procedural: the harder split, docs/data.md §2.1; the default
+        out_dir then ends in `_clutter`).
       preset, iou_mode, tie_order: see `NocsEvaluator`; preset None picks "housecat6d" for
         HouseCat6D and "dpdn" otherwise; tie order "stable" by default here (GT-mask detections
         all have score 1).
@@ -136,6 +138,8 @@ def evaluate_checkpoint(
     Returns:
       the dict written to `metrics.json`, plus "out_dir".
     """
+    if split not in TEST_SPLITS:
+        raise ValueError(f"split: expected one of {TEST_SPLITS}, got {split!r}")
     from compose_jax.inference.predictor import Predictor
     from compose_jax.inference.runs import open_run
     from compose_jax.train import model_config
@@ -146,16 +150,18 @@ def evaluate_checkpoint(
     data_cfg = (config if config is not None else run_config).data
     if preset is None:
         preset = "housecat6d" if data_cfg.dataset == "housecat6d" else "dpdn"
-    out_dir = out_dir or os.path.join(workdir, f"eval_{step}")
+    out_dir = out_dir or os.path.join(workdir, f"eval_{step}") + (
+        "" if split == "test" else f"_{split}")  # fmt: skip
     os.makedirs(out_dir, exist_ok=True)
     predictor = Predictor(model, use_rgb=mcfg.use_rgb, batch_size=batch_size)
     kw = dict(preset=preset, iou_mode=iou_mode, tie_order=tie_order, progress=progress)
     passes = {"plain": 0.0} | ({"occaug": float(occlusion)} if occlusion > 0 else {})
     summary: dict[str, Any] = {"workdir": os.path.abspath(workdir), "step": step,
-                               "dataset": data_cfg.dataset, "num_frames": num_frames}  # fmt: skip
+                               "dataset": data_cfg.dataset, "split": split,
+                               "num_frames": num_frames}  # fmt: skip
     tables, metrics = [], {}
     for name, occ in passes.items():
-        frames = make_frames(data_cfg, mcfg, occlusion=occ, num_frames=num_frames)
+        frames = make_frames(data_cfg, mcfg, occlusion=occ, num_frames=num_frames, split=split)
         m, comp, examples = run_pass(predictor, frames, os.path.join(out_dir, f"results_{name}"),
                                      num_examples=num_examples if name == "plain" else 0, **kw)  # fmt: skip
         metrics[name] = m

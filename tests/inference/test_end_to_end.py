@@ -78,6 +78,18 @@ def test_bin_evaluate_checkpoint(workdir, tmp_path):
     assert metrics.to_dict()["table_percent"] == summary["plain"]["table_percent"]
 
 
+def test_evaluate_checkpoint_on_the_clutter_split(workdir):
+    from compose_jax.inference.evaluate import evaluate_checkpoint
+
+    summary = evaluate_checkpoint(workdir, num_frames=1, occlusion=0.0, num_examples=0,
+                                  progress=False, split="clutter")  # fmt: skip
+    assert summary["split"] == "clutter" and summary["out_dir"].endswith("eval_2_clutter")
+    names = os.listdir(os.path.join(summary["out_dir"], "results_plain"))
+    assert names == ["results_clutter_0000.pkl"]
+    with pytest.raises(ValueError, match="split"):
+        evaluate_checkpoint(workdir, num_frames=1, occlusion=0.0, split="val", progress=False)
+
+
 def test_bin_predict_point_cloud(workdir, tmp_path):
     import trimesh
 
