@@ -117,7 +117,7 @@ class WorkdirLock:
         self.heartbeat_s = float(heartbeat_s)
         self.stale_s = _stale_s() if stale_s is None else float(stale_s)
         self._fd: int | None = None
-        self._created_workdir = False
+        self._created: list[str] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.record: dict = {}
@@ -126,7 +126,11 @@ class WorkdirLock:
         """Take the lock, or raise WorkdirLockedError naming the holder."""
         if self._fd is not None:
             return self
-        self._created_workdir = not os.path.isdir(self.workdir)
+        self._created = []  # the folders this lock creates, the workdir first
+        folder = self.workdir
+        while not os.path.isdir(folder) and folder != os.path.dirname(folder):
+            self._created.append(folder)
+            folder = os.path.dirname(folder)
         os.makedirs(self.workdir, exist_ok=True)
         try:
             self._fd = self._open_locked()
@@ -238,12 +242,12 @@ class WorkdirLock:
         self._fd = None
 
     def _remove_created_workdir(self) -> None:
-        if self._created_workdir:
+        for folder in self._created:  # only while empty: a refused run leaves nothing behind
             try:
-                os.rmdir(self.workdir)  # only if empty: a refused run leaves nothing behind
+                os.rmdir(folder)
             except OSError:
-                pass
-            self._created_workdir = False
+                break
+        self._created = []
 
     def __enter__(self) -> WorkdirLock:
         return self.acquire()

@@ -64,7 +64,7 @@ def test_second_lock_is_refused_naming_the_holder_and_release_removes_the_file(t
 
 def test_a_run_refused_after_the_lock_leaves_no_workdir_behind(tmp_path):
     fresh = tmp_path / "new"
-    WorkdirLock(fresh, heartbeat_s=0).acquire().release()  # e.g. its data set did not open
+    WorkdirLock(fresh / "deeper", heartbeat_s=0).acquire().release()  # its data did not open
     assert not fresh.exists()
     lock = WorkdirLock(fresh, heartbeat_s=0).acquire()
     (fresh / "metrics.jsonl").write_text("")  # a run that wrote something keeps its folder
