@@ -75,7 +75,8 @@ class OrbaxErrorCapture(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.levelno >= logging.ERROR and f"{os.sep}orbax{os.sep}" in record.pathname:
-            self.records.append(record.getMessage().splitlines()[0][:300])
+            if len(self.records) < 50:  # their first lines, for the debug log of the failure
+                self.records.append(record.getMessage().splitlines()[0][:300])
             return False
         return True
 
