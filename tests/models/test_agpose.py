@@ -22,7 +22,7 @@ from flax import nnx
 
 from compose_jax import models
 from compose_jax.losses import agpose_loss
-from compose_jax.losses.agpose import diversity_loss, inlier_mask
+from compose_jax.losses.agpose import canonical_rotation, diversity_loss, inlier_mask
 from compose_jax.models import AgPoseConfig, load_agpose
 from compose_jax.models.agpose import Augmentation
 from compose_jax.train.objective import agpose_loss_kwargs
@@ -106,14 +106,13 @@ def test_training_forward_and_losses_equal_public(fixture):
     for name, value in terms.items():
         close(f"loss {name}", jnp.mean(value), outputs[f"loss_{name}"])
     close("loss all", jnp.mean(total), outputs["loss_all"])
+    # the loss built the public loader's inlier mask from model_points (not given pc_mask)
+    rot = canonical_rotation(batch["rotation"], batch["category"])
     mask = inlier_mask(
-        batch["points"],
-        batch["model_points"],
-        jnp.asarray(inputs["rotation"]),  # laptop / mug rows are not canonicalised
-        batch["translation"],
-        batch["size"],
+        batch["points"], batch["model_points"], rot, batch["translation"], batch["size"]
     )
-    np.testing.assert_array_equal(np.asarray(mask)[1:], inputs["pc_mask"][1:])
+    np.testing.assert_array_equal(np.asarray(mask), inputs["pc_mask"])
+    assert not inputs["pc_mask"].all()  # the outliers are masked out
 
 
 def test_loader_names_bad_keys(fixture):
