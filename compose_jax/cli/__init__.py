@@ -5,6 +5,7 @@
   compose-predict       `compose_jax.cli.predict`       pose and size of one input
   compose-overfit       `compose_jax.cli.overfit`       the rotation fit on fixed instances
   compose-make-dataset  `compose_jax.cli.make_dataset`  render procedural shards / NOCS layouts
+  compose-export        `compose_jax.cli.export`        a checkpoint as model.safetensors + config.json
 
 `bin/ablate` and `bin/bench` stay scripts of the checkout (they drive `configs/` and
 `benchmarks/`).

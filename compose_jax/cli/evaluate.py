@@ -6,6 +6,8 @@ bin/evaluate --results DIR [--preset dpdn|nocs2019|spd|housecat6d] [--iou legacy
 bin/evaluate --workdir runs/demo [--config configs/default.py] [--checkpoint STEP]
              [--num_frames 100] [--occlusion 0.25] [--split test|clutter] [--out_dir DIR]
              [--speed]
+bin/evaluate --model pretrained/NAME [--dinov2_weights FILE] [--num_frames 100] [--out_dir DIR]
+             (an exported model, bin/export; results go to runs/eval_NAME unless --out_dir)
 ```
 """
 
@@ -24,14 +26,20 @@ from compose_jax.cli import use_compile_cache
 def _define_flags() -> None:
     """This command's flags, defined on first call (see `compose_jax.cli`)."""
     global _RESULTS, _CONFIG, _WORKDIR, _STEP, _OUT, _FRAMES, _OCC, _BATCH
-    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT, _SPLIT
+    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT, _MODEL, _DINOV2, _SPLIT
     _RESULTS = flags.DEFINE_string("results", None, "folder of per-image result pickles (*.pkl)")
     _CONFIG = config_flags.DEFINE_config_file(
         "config", None, "run config whose data section picks the test set"
     )
     _WORKDIR = flags.DEFINE_string("workdir", None, "training folder with checkpoints/")
+    _MODEL = flags.DEFINE_string("model", None, "exported model folder (bin/export), not --workdir")
+    _DINOV2 = flags.DEFINE_string(
+        "dinov2_weights", None, "the DINOv2 file of a network with the frozen DINOv2"
+    )
     _STEP = flags.DEFINE_integer("checkpoint", None, "checkpoint step (default: newest)")
-    _OUT = flags.DEFINE_string("out_dir", None, "output folder (default: WORKDIR/eval_STEP)")
+    _OUT = flags.DEFINE_string(
+        "out_dir", None, "output folder (default: WORKDIR/eval_STEP, or runs/eval_NAME for --model)"
+    )
     _FRAMES = flags.DEFINE_integer("num_frames", 100, "test frames (procedural) / cap (real data)")
     _OCC = flags.DEFINE_float("occlusion", 0.25, "OccAug fraction of the second pass; 0 skips it")
     _SPLIT = flags.DEFINE_enum(
@@ -60,8 +68,8 @@ def _define_flags() -> None:
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    if bool(_RESULTS.value) == bool(_WORKDIR.value):
-        raise app.UsageError("give exactly one of --results DIR or --workdir DIR")
+    if sum(bool(v) for v in (_RESULTS.value, _WORKDIR.value, _MODEL.value)) != 1:
+        raise app.UsageError("give exactly one of --results DIR, --workdir DIR or --model DIR")
     logging.getLogger("absl").setLevel(logging.WARNING)
     common = dict(preset=_PRESET.value, iou_mode=_IOU.value)
     try:
@@ -87,6 +95,8 @@ def main(argv):
         print(f"jax {jax.__version__}, devices: {jax.devices()}", file=sys.stderr)
         summary = evaluate_checkpoint(
             _WORKDIR.value,
+            model_dir=_MODEL.value,
+            dinov2_weights=_DINOV2.value,
             config=_CONFIG.value,
             step=_STEP.value,
             out_dir=_OUT.value,

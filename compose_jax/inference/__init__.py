@@ -2,8 +2,11 @@
 inputs, score it with the metric library (`compose_jax.evaluators`), time it.
 
   runs       `open_run(workdir, step=None) -> Run(model, config, step, workdir)`,
-             `read_run_config`, `readable_checkpoint`
-  predictor  `Predictor`: batched, jitted inference on lists of per-instance inputs
+             `open_pretrained(folder)` (the same `Run`), `open_model` / `read_model_config`
+             (either), `read_run_config`, `readable_checkpoint`
+  export     `export_run` (bin/export), `load_pretrained`: model.safetensors + config.json
+  predictor  `Predictor` (`Predictor.from_pretrained(folder)`): batched, jitted inference on
+             lists of per-instance inputs
   frames     test frames of each dataset (procedural, NOCS detections, HouseCat6D)
   evaluate   `evaluate_checkpoint`: `bin/evaluate`'s pose / completion / OccAug / speed report
   predict    `predict`: `bin/predict`'s single point cloud or RGB-D input
@@ -13,6 +16,24 @@ This layer imports train, checkpoint, models and the readers; `compose_jax.evalu
 numpy metrics) imports none of them.
 """
 
-from compose_jax.inference.runs import Run, open_run, read_run_config, readable_checkpoint
+from compose_jax.inference.predictor import Predictor
+from compose_jax.inference.runs import (
+    Run,
+    open_model,
+    open_pretrained,
+    open_run,
+    read_model_config,
+    read_run_config,
+    readable_checkpoint,
+)
 
-__all__ = ["Run", "open_run", "read_run_config", "readable_checkpoint"]
+__all__ = [
+    "Predictor",
+    "Run",
+    "open_model",
+    "open_pretrained",
+    "open_run",
+    "read_model_config",
+    "read_run_config",
+    "readable_checkpoint",
+]

@@ -1,4 +1,5 @@
-"""Checkpoint evaluation: `bin/evaluate --config ... --workdir ... [--checkpoint STEP]`.
+"""Checkpoint evaluation: `bin/evaluate --config ... --workdir ... [--checkpoint STEP]`, or of an
+exported model: `bin/evaluate --model DIR` (the same code path, see `runs.open_model`).
 
 Runs a trained model on the test frames (plain and with OccAug), writes one result pickle per
 frame in the published format, and reports the NOCS table, the OccAug drop, the completion
@@ -112,18 +113,23 @@ def _match_to_gt(frame: Frame, result: dict, completion: CompletionEvaluator,
 
 
 def evaluate_checkpoint(
-    workdir: str, *, config=None, step: int | None = None, out_dir: str | None = None,
-    num_frames: int = 100, occlusion: float = 0.25, preset: str | None = None,
-    iou_mode: str = "legacy", tie_order: str = "stable", batch_size: int = 8,
-    num_examples: int = 4, speed: bool = False, progress: bool = True, split: str = "test",
+    workdir: str | None = None, *, config=None, step: int | None = None,
+    out_dir: str | None = None, num_frames: int = 100, occlusion: float = 0.25,
+    preset: str | None = None, iou_mode: str = "legacy", tie_order: str = "stable",
+    batch_size: int = 8, num_examples: int = 4, speed: bool = False, progress: bool = True,
+    model_dir: str | None = None, dinov2_weights: str | None = None, split: str = "test",
 ) -> dict[str, Any]:  # fmt: skip
-    """Evaluates the checkpoint of `workdir` and writes everything to `out_dir`.
+    """Evaluates the checkpoint of `workdir` (or the exported model `model_dir`) and writes
+    everything to `out_dir`.
 
     Args:
-      workdir: training folder (`checkpoints/` inside).
+      workdir: training folder (`checkpoints/` inside); or
+      model_dir: an export folder (bin/export); exactly one of the two.
       config: a run ConfigDict whose `data` section picks the test set; default: the run's own.
-      step: checkpoint step; default the newest.
-      out_dir: default `workdir/eval_<step>`.
+      step: checkpoint step; default the newest (workdir only).
+      out_dir: default `workdir/eval_<step>`, or `runs/eval_<folder name>` in the current
+        directory for `model_dir` (an export folder may be read-only or in the repository).
+      dinov2_weights: the DINOv2 file of a network with the frozen DINOv2 (see `open_model`).
       num_frames: test frames (procedural; a cap for the real datasets).
       occlusion: OccAug mask fraction for the second pass (the paper: 0.25); 0 skips it.
       split: "test", or "clutter" (procedural: the harder split, docs/data.md §2.1; the default
@@ -141,24 +147,27 @@ def evaluate_checkpoint(
     if split not in TEST_SPLITS:
         raise ValueError(f"split: expected one of {TEST_SPLITS}, got {split!r}")
     from compose_jax.inference.predictor import Predictor
-    from compose_jax.inference.runs import open_run
+    from compose_jax.inference.runs import open_model
     from compose_jax.train import model_config
 
-    run = open_run(workdir, step)  # a corrupt checkpoint is a one-line ValueError
+    # a corrupt checkpoint or export is a one-line ValueError
+    run = open_model(workdir, model_dir=model_dir, step=step, dinov2_weights=dinov2_weights)
     model, run_config, step = run.model, run.config, run.step  # the step actually restored
     mcfg = model_config(run_config)
     data_cfg = (config if config is not None else run_config).data
     if preset is None:
         preset = "housecat6d" if data_cfg.dataset == "housecat6d" else "dpdn"
-    out_dir = out_dir or os.path.join(workdir, f"eval_{step}") + (
+    out_dir = out_dir or default_out_dir(workdir, model_dir, step) + (
         "" if split == "test" else f"_{split}")  # fmt: skip
     os.makedirs(out_dir, exist_ok=True)
     predictor = Predictor(model, use_rgb=mcfg.use_rgb, batch_size=batch_size)
     kw = dict(preset=preset, iou_mode=iou_mode, tie_order=tie_order, progress=progress)
     passes = {"plain": 0.0} | ({"occaug": float(occlusion)} if occlusion > 0 else {})
-    summary: dict[str, Any] = {"workdir": os.path.abspath(workdir), "step": step,
+    summary: dict[str, Any] = {"workdir": run.workdir, "step": step,
                                "dataset": data_cfg.dataset, "split": split,
                                "num_frames": num_frames}  # fmt: skip
+    if model_dir:
+        summary["model"] = run.workdir  # the export folder; "step" is the step it came from
     tables, metrics = [], {}
     for name, occ in passes.items():
         frames = make_frames(data_cfg, mcfg, occlusion=occ, num_frames=num_frames, split=split)
@@ -183,12 +192,18 @@ def evaluate_checkpoint(
     with open(os.path.join(out_dir, "metrics.json"), "w") as f:
         json.dump(_json_ready(summary), f, indent=1, allow_nan=False)
     with open(os.path.join(out_dir, "metrics.md"), "w") as f:
-        f.write(
-            f"# {os.path.basename(os.path.abspath(workdir))} step {step}\n\n" + "\n".join(tables)
-        )
+        f.write(f"# {os.path.basename(run.workdir)} step {step}\n\n" + "\n".join(tables))
     summary["out_dir"] = out_dir
     summary["markdown"] = "\n".join(tables)
     return summary
+
+
+def default_out_dir(workdir: str | None, model_dir: str | None, step: int) -> str:
+    """`workdir/eval_<step>`, or `runs/eval_<name>` (current directory) for an export folder."""
+    if model_dir:
+        name = os.path.basename(os.path.normpath(os.path.abspath(model_dir)))
+        return os.path.join("runs", f"eval_{name}")
+    return os.path.join(workdir, f"eval_{step}")
 
 
 def _json_ready(value):

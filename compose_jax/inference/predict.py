@@ -125,28 +125,35 @@ def rgbd_inputs(depth_path, mask_path, intrinsics, *, color_path=None, mask_id=N
     return ext, color, k
 
 
-def predict(workdir: str, category: str, *, step: int | None = None, points_path=None,
+def predict(workdir: str | None, category: str, *, step: int | None = None, points_path=None,
             depth_path=None, mask_path=None, color_path=None, intrinsics=None, mask_id=None,
-            picture: str | None = None, seed: int = 0) -> dict[str, Any]:  # fmt: skip
+            picture: str | None = None, seed: int = 0, model_dir: str | None = None,
+            dinov2_weights: str | None = None) -> dict[str, Any]:  # fmt: skip
     """Pose and size of one object. Returns a JSON-ready dict (camera frame, metres).
+
+    The network is a training folder's checkpoint (`workdir`, `step`) or an exported folder
+    (`model_dir`, bin/export): exactly one of the two. `dinov2_weights`: the DINOv2 file of a
+    network with the frozen DINOv2 (required with `model_dir`, which does not hold it).
 
     Non-finite outputs (e.g. from a diverged checkpoint) are None in the returned dict, so it
     always serialises as strict JSON; `non_finite_fields` lists them.
 
     Raises:
-      FileNotFoundError: no checkpoint in `workdir`.
-      ValueError: unknown category, unreadable / empty / too small input, coordinates that are
+      FileNotFoundError: no checkpoint in `workdir` / no export in `model_dir`.
+      ValueError: both or neither of `workdir` and `model_dir`, unknown category, unreadable / empty / too small input, coordinates that are
         not finite metres within ``MAX_ABS_COORD_M``, wrong input kind, or a checkpoint that
         cannot be read (one line naming its folder).
     """
     from compose_jax.inference.predictor import Predictor
-    from compose_jax.inference.runs import open_run, read_run_config
+    from compose_jax.inference.runs import open_model, read_model_config
     from compose_jax.train import model_config
+
+    source = dict(workdir=workdir, model_dir=model_dir, step=step)
 
     if (points_path is None) == (depth_path is None):
         raise ValueError("give either a point-cloud file or a depth image (with a mask)")
     cloud = load_point_cloud(points_path) if points_path is not None else None
-    config = read_run_config(workdir, step)  # cheap: validate everything before the model loads
+    config = read_model_config(**source)  # cheap: validate everything before the model loads
     names, mcfg = categories_of(config.data.dataset), model_config(config)
     if category not in names:
         raise ValueError(f"unknown category {category!r}; this model knows {list(names)}")
@@ -161,7 +168,7 @@ def predict(workdir: str, category: str, *, step: int | None = None, points_path
         x, color, k = rgbd_inputs(depth_path, mask_path, intrinsics, color_path=color_path,
                                   mask_id=mask_id, num_points=mcfg.num_points,
                                   crop_size=mcfg.image_size, with_rgb=mcfg.use_rgb, seed=seed)  # fmt: skip
-    model = open_run(workdir, step).model
+    model = open_model(**source, dinov2_weights=dinov2_weights).model
     x["category"] = np.int32(names.index(category))
     out = {
         key: v[0] for key, v in Predictor(model, use_rgb=mcfg.use_rgb, batch_size=1)([x]).items()

@@ -39,6 +39,25 @@ class Predictor:
 
         self.forward = jax.jit(forward)
 
+    @classmethod
+    def from_pretrained(cls, folder: str, *, batch_size: int = 8,
+                        dinov2_weights: str | None = None) -> Predictor:  # fmt: skip
+        """A Predictor of an exported model folder (bin/export; docs/pretrained.md).
+
+        Args:
+          folder: holds model.safetensors and config.json.
+          batch_size: the padded batch size.
+          dinov2_weights: the DINOv2 file of a network with the frozen DINOv2 (verified against
+            its recorded sha256; required there).
+
+        Raises:
+          FileNotFoundError / ValueError: see `compose_jax.inference.export.load_pretrained`.
+        """
+        from compose_jax.inference.runs import open_pretrained
+
+        run = open_pretrained(folder, dinov2_weights=dinov2_weights)
+        return cls(run.model, use_rgb=run.model.config.use_rgb, batch_size=batch_size)
+
     def arrays(self, inputs: Sequence[dict[str, Any]]) -> tuple:
         """(points (B, N, 3) f32, category (B,) i32, rgb or None, choose or None) of `inputs`.
 

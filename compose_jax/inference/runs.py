@@ -1,4 +1,6 @@
-"""Opening a trained run: one function gives the network, its config and the step restored."""
+"""Opening a trained network: a training folder (`open_run`) or an exported one
+(`open_pretrained`, see `compose_jax.inference.export`) gives the same `Run`; `open_model` /
+`read_model_config` take either, so evaluation and prediction share one code path."""
 
 from __future__ import annotations
 
@@ -6,7 +8,15 @@ import contextlib
 import os
 from typing import Any, NamedTuple
 
-__all__ = ["Run", "open_run", "read_run_config", "readable_checkpoint"]
+__all__ = [
+    "Run",
+    "open_model",
+    "open_pretrained",
+    "open_run",
+    "read_model_config",
+    "read_run_config",
+    "readable_checkpoint",
+]
 
 
 class Run(NamedTuple):
@@ -14,8 +24,8 @@ class Run(NamedTuple):
 
     model: Any  # a ComPose nnx.Module in eval mode
     config: Any  # the run's ml_collections.ConfigDict, in today's layout
-    step: int  # the checkpoint step actually restored
-    workdir: str  # absolute
+    step: int  # the checkpoint step actually restored (exported, for a pretrained folder)
+    workdir: str  # absolute: the training folder, or the pretrained folder
 
 
 @contextlib.contextmanager
@@ -57,9 +67,10 @@ def read_run_config(workdir: str, step: int | None = None):
             return ml_collections.ConfigDict(upgrade_config_dict(ckpt.read_config(step)))
 
 
-def open_run(workdir: str, step: int | None = None) -> Run:
+def open_run(workdir: str, step: int | None = None, *, dinov2_weights: str | None = None) -> Run:
     """The network of `workdir` at `step` (default: the newest checkpoint that reads and
     verifies; a newer corrupt one is skipped with a warning), its config and the step restored.
+    `dinov2_weights`: where an RGB-D run's DINOv2 file is now, if it has moved.
 
     Raises:
       FileNotFoundError: no checkpoint (or not that step).
@@ -68,5 +79,50 @@ def open_run(workdir: str, step: int | None = None) -> Run:
     from compose_jax.train import restore_run
 
     with readable_checkpoint(workdir):
-        model, config, restored = restore_run(workdir, step)
+        model, config, restored = restore_run(workdir, step, dinov2_weights=dinov2_weights)
     return Run(model, config, restored, os.path.abspath(workdir))
+
+
+def open_pretrained(folder: str, *, dinov2_weights: str | None = None) -> Run:
+    """The network of an export folder (bin/export) as a `Run`: its config has the sections
+    model, data, loss (defaults) and seed; `step` is the step it was exported from.
+
+    Raises:
+      FileNotFoundError / ValueError: see `export.load_pretrained`.
+    """
+    from compose_jax.inference.export import load_pretrained
+
+    model, config, step = load_pretrained(folder, dinov2_weights=dinov2_weights)
+    return Run(model, config, step, os.path.abspath(folder))
+
+
+def _one_source(workdir: str | None, model_dir: str | None, step: int | None) -> None:
+    if bool(workdir) == bool(model_dir):
+        raise ValueError(
+            f"give exactly one of a training folder (--workdir) or an exported model (--model), "
+            f"got workdir={workdir!r} and model={model_dir!r}"
+        )
+    if model_dir and step is not None:
+        raise ValueError(f"a checkpoint step ({step}) applies to --workdir, not to --model")
+
+
+def open_model(workdir: str | None = None, *, model_dir: str | None = None,
+               step: int | None = None, dinov2_weights: str | None = None) -> Run:  # fmt: skip
+    """`open_run(workdir, step)` or `open_pretrained(model_dir)`: exactly one of the two
+    (`step` applies to a workdir only)."""
+    _one_source(workdir, model_dir, step)
+    if model_dir:
+        return open_pretrained(model_dir, dinov2_weights=dinov2_weights)
+    return open_run(workdir, step, dinov2_weights=dinov2_weights)
+
+
+def read_model_config(workdir: str | None = None, *, model_dir: str | None = None,
+                      step: int | None = None):  # fmt: skip
+    """The run ConfigDict of a training folder (`read_run_config`) or of an export folder
+    (its config.json), without loading the network."""
+    _one_source(workdir, model_dir, step)
+    if model_dir:
+        from compose_jax.inference.export import pretrained_run_config, read_pretrained_config
+
+        return pretrained_run_config(read_pretrained_config(model_dir))
+    return read_run_config(workdir, step)
