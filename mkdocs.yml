@@ -47,6 +47,7 @@ validation:
 nav:
   - Home: index.md
   - Usage: usage.md
+  - Exported weights: pretrained.md
   - Results: results.md
   - The paper's tables: paper_tables.md
   - Guides:
@@ -57,10 +58,12 @@ nav:
       - NOCS evaluation semantics: nocs_eval.md
       - Geometric ops: ops.md
       - Performance: performance.md
+      - The comparison of Fig. 2 / Tab. 4: compare.md
       - Reliability: reliability.md
   - Design:
       - Architecture and design notes: architecture.md
       - DINOv2: dinov2.md
+      - AG-Pose: agpose.md
       - The NOCS frame: nocs_frame.md
       - JAX idioms: jax_idioms.md
       - Contracts: CONTRACTS.md
@@ -78,3 +81,4 @@ nav:
       - compose_jax.evaluators: api/evaluators.md
       - compose_jax.inference: api/inference.md
       - compose_jax.cli: api/cli.md
+      - compose_jax.compare: api/compare.md

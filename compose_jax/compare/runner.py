@@ -179,7 +179,9 @@ def run_comparison(
       out_dir: one workdir per training run, ``rows/``, ``eval/``, compare.md and the PNG.
       base: a depth-only ComPose run config (e.g. configs/default.py:depth).
       systems: a subset of ``report.SYSTEMS``.
-      steps, batch_size, seed: the shared budget of every training run.
+      steps: training steps of every run (the shared budget).
+      batch_size: batch size of every training run.
+      seed: seed of every training run.
       num_frames: procedural test frames (the same for every system).
       occlusion: OccAug fraction of the second pass.
       speed_batch: the larger batch of the speed measurement (and of the evaluation).
