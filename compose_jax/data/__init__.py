@@ -1,7 +1,8 @@
 """Category-level data: procedural shapes and scenes, user meshes (docs/meshes.md), NOCS /
-HouseCat6D readers, a CAMERA25 writer, augmentation, OccAug and the host-side batch iterator
-(numpy only; no JAX here, so worker processes never initialise it). Sharding onto devices
-lives in ``compose_jax.sharding``.
+HouseCat6D readers, a CAMERA25 writer, augmentation, OccAug, the cluttered stream and its
+occlusion statistics (docs/data.md §2.1-2.2) and the host-side batch iterator (numpy only; no
+JAX here, so worker processes never initialise it). Sharding onto devices lives in
+``compose_jax.sharding``.
 """
 
 from compose_jax.data._constants import (
@@ -22,7 +23,9 @@ from compose_jax.data._constants import (
     resolve_intrinsics,
 )
 from compose_jax.data.augment import augment_sample, jitter_colour, occlude_mask
+from compose_jax.data.clutter import CLUTTER_SPLIT, Clutter
 from compose_jax.data.housecat import HouseCat6DDataset
+from compose_jax.data.masks import imperfect_mask
 from compose_jax.data.mesh_dataset import MeshDataset, open_mesh_source
 from compose_jax.data.meshes import MeshOptions, load_mesh_library, parse_orientation
 from compose_jax.data.mixture import MixtureDataset
@@ -40,9 +43,15 @@ from compose_jax.data.sample import (
 )
 from compose_jax.data.shapes import make_shape, sample_model_points, shape_instance_id
 from compose_jax.data.shards import ShardDataset, write_shards
+from compose_jax.data.visibility import split_statistics, visible_fractions
 
 __all__ = [
     "categories_of",
+    "CLUTTER_SPLIT",
+    "Clutter",
+    "imperfect_mask",
+    "split_statistics",
+    "visible_fractions",
     "HouseCat6DDataset",
     "MeshDataset",
     "MeshOptions",
