@@ -93,13 +93,13 @@ def test_bin_evaluate_on_a_workdir_it_cannot_write_is_one_line(two_trainers):
     before = sorted(os.listdir(wd))
     code = (
         "import errno, os, sys\n"
-        "real = os.makedirs\n"
+        "real, workdir = os.makedirs, sys.argv[1]\n"
         "def makedirs(path, *a, **k):\n"
-        "    if os.path.abspath(path).startswith(sys.argv[1]):\n"
+        "    if os.path.abspath(path).startswith(workdir):\n"
         "        raise PermissionError(errno.EACCES, 'Permission denied', path)\n"
         "    return real(path, *a, **k)\n"
         "os.makedirs = makedirs\n"
-        "sys.argv = ['bin/evaluate', '--workdir=' + sys.argv[1], '--num_frames=1']\n"
+        "sys.argv = ['bin/evaluate', '--workdir=' + workdir, '--num_frames=1']\n"
         "from compose_jax.cli.evaluate import run\n"
         "run()\n"
     )
