@@ -2,7 +2,9 @@
 the unchanged test split, the "clutter" test split and determinism (compose_jax.data.clutter)."""
 
 import dataclasses
-import hashlib
+import functools
+import pathlib
+import sys
 
 import numpy as np
 import pytest
@@ -13,35 +15,97 @@ from compose_jax.data.render import EDGE_JUMP_M, corrupt_depth
 from compose_jax.data.sample import crop_window
 from compose_jax.data.visibility import visible_fractions
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import make_stream_fixture as msf  # noqa: E402
+
 TINY = dict(image_size=(120, 160), num_points=64, num_model_points=64)
 
+# What a last-bit difference of the CPU's SIMD paths (Embree's ISA kernels, numpy's SIMD
+# transcendentals, BLAS) can move, and no real change of the stream stays within.
+PARAM_RTOL, PARAM_ATOL = 1e-6, 1e-9  # drawn scene parameters (float64)
+LABEL_RTOL, LABEL_ATOL = 1e-6, 1e-7  # sample labels (float32)
+# training augmentation scales the translation about the points' centroid, which a rounded
+# millimetre flipping in one of the 1024 points moves by ~1 um / 1024: 1 um absolute
+TRANSLATION_ATOL_M = 1e-6
+PIXELS_AGREE = 0.999  # masks equal / depth within 1 mm on this fraction of the pixels
+# a last-bit difference moves a rounded millimetre only where the depth sits at a rounding
+# boundary (~1e-4 of the pixels); a changed draw or noise model moves most of them
+MM_EQUAL = 0.99
+COLOUR_BLOCKS_AGREE = 0.995  # 8 x 8 colour block means within one level
+POINTS_M = 1e-3  # point cloud centroid and extent, metres
+EXACT = (
+    "frame.category", "frame.instance_id", "frame.mask_id", "frame.handle_visible",
+    "frame.mesh_counts", "samples.count", "samples.category", "samples.handle_visible",
+)  # fmt: skip
+PARAMS = (
+    "frame.intrinsics", "frame.rotation", "frame.translation", "frame.scale", "frame.size",
+    "frame.extents", "frame.mesh_moments",
+)  # fmt: skip
+LABELS = ("samples.rotation", "samples.translation", "samples.size", "samples.scale")
+POINTS = ("samples.points_centroid", "samples.points_extent", "samples.model_obs_centroid")
 
-def _digest(arrays):
-    h = hashlib.sha256()
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
-    return h.hexdigest()[:16]
+
+@functools.cache
+def _reference(split, index, rgb):
+    """The case's arrays in tests/data/fixtures/stream_1621b23.npz (make_stream_fixture.py)."""
+    prefix = msf.case_name(split, index, rgb) + "."
+    with np.load(msf.FIXTURE) as f:
+        return {k[len(prefix) :]: f[k] for k in f.files if k.startswith(prefix)}
 
 
-# computed on the code before the clutter stream existed (commit 1621b23): frame = depth, mask
-# (and colour), samples = every array of every sample of load_item(index, epoch=1)
-_BEFORE = {
-    ("test", 0, False): ("0fff8d01dcb0c903", "5c83cff0e9474ade"),
-    ("test", 11, True): ("24f67524110e92eb", "08b333baa3f77fd7"),
-    ("train", 5, False): ("95de40c6df900dac", "4e9018a76c12e896"),
-}
+def _share(ok):
+    """Fraction of True in ``ok`` (1 when empty)."""
+    return float(np.mean(ok)) if np.size(ok) else 1.0
 
 
-@pytest.mark.parametrize("split, index, rgb", sorted(_BEFORE))
-def test_default_stream_and_test_split_bit_identical_to_before(split, index, rgb):
-    # the main job's splits (max_objects 2 in configs/default.py; the base config's 4 with RGB)
-    ds = ProceduralDataset(split=split, max_objects=4 if rgb else 2, with_rgb=rgb)
+def assert_stream_matches(ds, index, ref):
+    """Frame ``index`` of ``ds`` and its samples (epoch 1) against the stored summaries ``ref``,
+    with the tolerances above (AssertionError naming the field otherwise)."""
     frame = ds.frame(index)
-    samples, _ = ds.load_item(index, epoch=1)
-    got_frame = _digest([frame.depth, frame.mask] + ([frame.color] if rgb else []))
-    got_samples = _digest([v for s in samples for _, v in sorted(s.items())])
-    assert (got_frame, got_samples) == _BEFORE[(split, index, rgb)]
+    samples, _ = ds.load_item(index, epoch=msf.EPOCH)
+    got = {f"frame.{k}": v for k, v in msf.frame_summary(frame).items()}
+    got.update({f"samples.{k}": v for k, v in msf.sample_summary(samples).items()})
+    assert sorted(got) == sorted(ref)
+    for key in EXACT:
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    for key in PARAMS:
+        np.testing.assert_allclose(got[key], ref[key], PARAM_RTOL, PARAM_ATOL, err_msg=key)
+    agree = got["frame.mask"] == ref["frame.mask"]
+    assert _share(agree) >= PIXELS_AGREE, f"masks equal on {_share(agree):.4%}"
+    depth = msf.millimetres(frame.depth).astype(np.int64)
+    for key, g, on in (
+        ("depth_clean_mm", got["frame.depth_clean_mm"], agree),
+        ("depth_objects_mm", depth[ref["frame.mask"] > 0], agree[ref["frame.mask"] > 0]),
+        ("depth_grid_mm", depth[:: msf.GRID, :: msf.GRID], agree[:: msf.GRID, :: msf.GRID]),
+    ):
+        diff = np.abs(g.astype(np.int64) - ref[f"frame.{key}"].astype(np.int64))[on]
+        assert _share(diff <= 1) >= PIXELS_AGREE, f"{key}: {_share(diff <= 1):.4%} within 1 mm"
+        assert _share(diff == 0) >= MM_EQUAL, f"{key}: {_share(diff == 0):.4%} the same mm"
+    if "frame.color_blocks" in ref:
+        diff = np.abs(got["frame.color_blocks"].astype(np.float64) - ref["frame.color_blocks"])
+        assert np.mean(diff <= 1.0) >= COLOUR_BLOCKS_AGREE, f"colour: {np.mean(diff <= 1.0)}"
+        np.testing.assert_allclose(
+            got["frame.color_instance_mean"], ref["frame.color_instance_mean"], atol=1.0
+        )
+        np.testing.assert_allclose(got["samples.rgb_mean"], ref["samples.rgb_mean"], atol=0.02)
+    for key in LABELS:
+        atol = TRANSLATION_ATOL_M if key == "samples.translation" else LABEL_ATOL
+        np.testing.assert_allclose(got[key], ref[key], LABEL_RTOL, atol, err_msg=key)
+    m_got, m_ref = got["samples.model_points"], ref["samples.model_points"]
+    close = np.all(np.abs(m_got - m_ref) <= LABEL_ATOL + LABEL_RTOL * np.abs(m_ref), -1)
+    assert close.mean() >= PIXELS_AGREE, f"model_points: {close.mean():.4%} of points close"
+    assert np.all(np.abs(got["samples.bbox"] - ref["samples.bbox"]) <= 1), "bbox"
+    for key in POINTS:
+        np.testing.assert_allclose(got[key], ref[key], atol=POINTS_M, rtol=0, err_msg=key)
+
+
+@pytest.mark.parametrize("split, index, rgb", msf.CASES)
+def test_default_stream_and_test_split_unchanged_since_1621b23(split, index, rgb):
+    """The clutter work left the main job's stream and the test split as commit 1621b23 drew
+    them (old numbers stay comparable): the fixture holds that code's scene parameters, masks,
+    millimetre depth, colour block means and sample labels, compared with tolerances that a
+    last-bit difference between CPUs cannot break but a changed draw or pose would."""
+    assert_stream_matches(msf.dataset(split, rgb), index, _reference(split, index, rgb))
 
 
 def _pair(clutter_a, clutter_b, index, **kw):
