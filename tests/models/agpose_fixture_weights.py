@@ -2,7 +2,8 @@
 
 The public AG-Pose network has fixed widths (D = 256, PointNet++ up to 512 channels: about 5 M
 parameters, 20 MB in float32), far more than a committed fixture should hold. So the fixture
-stores only the parameter table (public state-dict name -> shape) and a SHA-256 of the values;
+stores only the parameter table (public state-dict name -> shape), a SHA-256 of the values
+(provenance) and per-name sums of them (``moments``, what the test checks, to a tolerance);
 both make_agpose_fixture.py (torch side) and test_agpose.py (JAX side) regenerate the values here,
 with NumPy's legacy ``RandomState`` (its streams are frozen across NumPy versions), seeded per
 name. BatchNorm running statistics are not generated: they are calibrated on the fixture batch
@@ -63,6 +64,34 @@ def generated_names(shapes: Mapping[str, tuple[int, ...]]) -> list[str]:
 
 def generate_all(shapes: Mapping[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
     return {n: generate(n, tuple(shapes[n])) for n in generated_names(shapes)}
+
+
+def moments(arrays: Mapping[str, np.ndarray]) -> dict[str, list[float]]:
+    """Per name [sum, sum |x|, sum x^2, max |x|, sum w x] (float64) of the float32 values, with
+    integer weights w = (flat index mod 7) - 3 so that a permuted or transposed layout shows.
+
+    The values come from ``RandomState.standard_normal``, whose polar method calls libm's log:
+    another CPU (or libm build) may round one of millions of values differently in the last
+    bit, which breaks a SHA-256 but moves these sums by ~1e-7 relative; other values (a changed
+    seed, scale or name rule) move them by far more (``moments_close``)."""
+    out = {}
+    for name in sorted(arrays):
+        a = np.asarray(arrays[name], np.float32).astype(np.float64).ravel()
+        w = np.arange(a.size) % 7 - 3.0
+        out[name] = [float(a.sum()), float(np.abs(a).sum()), float((a * a).sum()),
+                     float(np.abs(a).max()), float((w * a).sum())]  # fmt: skip
+    return out
+
+
+def moments_close(got: Mapping, want: Mapping, rtol: float = 1e-6) -> list[str]:
+    """Names whose ``moments`` differ beyond ``rtol`` (the signed sums relative to sum |x|)."""
+    bad = sorted(set(got) ^ set(want))
+    for name in sorted(set(got) & set(want)):
+        (s, a, q, m, ws), (s0, a0, q0, m0, ws0) = got[name], want[name]
+        signed = max(abs(s - s0), abs(ws - ws0) / 3)  # |sum w x| <= 3 sum |x|
+        if signed > rtol * max(a0, 1e-30) or not np.allclose([a, q, m], [a0, q0, m0], rtol, 0):
+            bad.append(name)
+    return bad
 
 
 def digest(arrays: Mapping[str, np.ndarray]) -> str:

@@ -321,6 +321,7 @@ def main(public: str, commit: str):
     meta = {
         "shapes": {k: list(v) for k, v in shapes.items()},
         "generated_sha256": fw.digest(params),
+        "generated_moments": fw.moments(params),
         "centers": CENTERS,
         "image_size": IMG,
         "dinov2": "tests/models/fixtures/dinov2/plain",

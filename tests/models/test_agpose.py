@@ -3,7 +3,7 @@
 The public model (``Leeiieeo/AG-Pose``, commit in fixtures/agpose/VERSIONS.txt) at its own widths
 (D = 256, K = 96, 64 bins, 10 points per keypoint), N = 128 points, the tiny DINOv2 of
 fixtures/dinov2/plain as its frozen encoder; parameters regenerated from their names
-(agpose_fixture_weights.py, checked by digest), BatchNorm statistics stored. Every compared
+(agpose_fixture_weights.py, checked by their sums), BatchNorm statistics stored. Every compared
 array must agree within 1e-4 of its largest magnitude, every loss term within 1e-4 relative.
 """
 
@@ -57,7 +57,10 @@ def fixture():
     meta = json.loads((FIX / "params.json").read_text())
     shapes = {k: tuple(v) for k, v in meta["shapes"].items()}
     params = fw.generate_all(shapes)
-    assert fw.digest(params) == meta["generated_sha256"], "regenerated parameters differ"
+    # to a tolerance, not by SHA-256: libm's log under the normals may differ in a last bit on
+    # another CPU, which changes no output beyond RTOL but would break a digest
+    bad = fw.moments_close(fw.moments(params), meta["generated_moments"])
+    assert not bad, f"regenerated parameters differ from the fixture's: {bad[:5]}"
     state = {**params, **dict(np.load(FIX / "buffers.npz"))}
     inputs = dict(np.load(FIX / "inputs.npz"))
     outputs = dict(np.load(FIX / "outputs.npz"))
