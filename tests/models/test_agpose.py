@@ -45,11 +45,19 @@ COMPARED = (
 )
 
 
-def close(name, got, want):
+# The training-mode NOCS (BatchNorm on batch statistics, then the 64-bin soft-argmax) is
+# ill-conditioned in float32 at these random weights: against the same JAX network run in
+# float64, JAX float32 is off by 4.3e-4 of the largest value and the public PyTorch float32 by
+# 4.9e-4 (measured once, docs/agpose.md). The two float32 results agree to 3.6e-4, i.e. as well
+# as either agrees with the exact value, so that one array gets 1e-3; everything else 1e-4.
+TRAIN_NOCS_RTOL = 1e-3
+
+
+def close(name, got, want, rtol=RTOL):
     got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
     assert got.shape == want.shape, (name, got.shape, want.shape)
     err = np.max(np.abs(got - want))
-    assert err <= RTOL * max(np.max(np.abs(want)), 1e-12), f"{name}: max error {err:.3g}"
+    assert err <= rtol * max(np.max(np.abs(want)), 1e-12), f"{name}: max error {err:.3g}"
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +113,8 @@ def test_training_forward_and_losses_equal_public(fixture):
 
     out, (total, terms) = jax.jit(run)(params, rest, batch)
     for name in COMPARED:
-        close(f"train {name}", getattr(out, name), outputs[f"train_{name}"])
+        rtol = TRAIN_NOCS_RTOL if name == "keypoint_nocs" else RTOL
+        close(f"train {name}", getattr(out, name), outputs[f"train_{name}"], rtol)
     for name, value in terms.items():
         close(f"loss {name}", jnp.mean(value), outputs[f"loss_{name}"])
     close("loss all", jnp.mean(total), outputs["loss_all"])
