@@ -33,6 +33,7 @@ from compose_jax.models import (
     canonical_image_encoder,
     tiny_config,
 )
+from compose_jax.models.agpose_config import AGPOSE_ARCH
 
 __all__ = [
     "LOSS_DEFAULTS",
@@ -53,7 +54,7 @@ DATASETS = ("procedural", "camera25", "real275", "housecat6d", "meshes")  # docs
 FILL_HOLES = ("auto", "on", "off")
 
 # Variants understood by every config file, besides the ablation names of the model (ABLATIONS).
-VARIANTS = ("depth", "rgbd", "runlocal")
+VARIANTS = ("depth", "rgbd", "runlocal", "agpose")
 
 # `config.loss`: the objective's settings (paper §3.4: L_all = 15 L_com + L_score + 2 L_corr +
 # L_geo). They live with the training run, not the network: they change no parameter shape.
@@ -93,13 +94,39 @@ def _model_dict(cfg: ComPoseConfig) -> dict:
 
 
 def model_config(config: ml_collections.ConfigDict) -> ComPoseConfig:
-    """The ComPoseConfig of a run config (raises ValueError for inconsistent fields)."""
-    fields = {f.name for f in dataclasses.fields(ComPoseConfig)}
+    """The ComPoseConfig of a run config (raises ValueError for inconsistent fields); an
+    AgPoseConfig for `model.arch = "agpose"`."""
     given = dict(config.model)
+    arch = given.pop("arch", "compose")
+    if arch == AGPOSE_ARCH:
+        from compose_jax.models import AgPoseConfig
+
+        return _dataclass_of(AgPoseConfig, given, "config.model")
+    if arch != "compose":
+        raise ValueError(f"config.model.arch must be 'compose' or {AGPOSE_ARCH!r}, got {arch!r}")
+    return _dataclass_of(ComPoseConfig, given, "config.model")
+
+
+def _dataclass_of(cls, given: dict, where: str):
+    fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(given) - fields)
     if unknown:
-        raise ValueError(f"config.model has fields ComPoseConfig does not know: {unknown}")
-    return ComPoseConfig(**{k: to_tuples(v) for k, v in given.items()})
+        raise ValueError(f"{where} has fields {cls.__name__} does not know: {unknown}")
+    return cls(**{k: to_tuples(v) for k, v in given.items()})
+
+
+def _agpose_variant(c: ml_collections.ConfigDict, *, tiny: bool) -> None:
+    """`agpose`: the AG-Pose baseline (models/agpose.py, docs/agpose.md) in the input setting the
+    other variants chose: depth-only (D = 128), or with `rgbd` the same image branch as ComPose's
+    (D = 256; the frozen DINOv2 on the real data, the small CNN on procedural crops). Every field
+    both networks share (points, categories, image branch, PointNet++ widths) is kept; the
+    AG-Pose-only ones take AgPoseConfig's defaults (`agpose_tiny_config` after `runlocal`)."""
+    from compose_jax.models import AgPoseConfig, agpose_tiny_config
+
+    base = agpose_tiny_config() if tiny else AgPoseConfig()
+    shared = {f.name for f in dataclasses.fields(AgPoseConfig)} - {"fps_skip_small_norm"}
+    keep = {k: to_tuples(v) for k, v in c.model.items() if k in shared}
+    c.model = {"arch": AGPOSE_ARCH, **_model_dict(dataclasses.replace(base, **keep))}
 
 
 def upgrade_config_dict(config: dict) -> dict:
@@ -231,6 +258,11 @@ def apply_variants(c: ml_collections.ConfigDict, arg: str | None) -> ml_collecti
         c.model.image_encoder = "dinov2"  # AG-Pose's image branch (docs/architecture.md §3)
         if "runlocal" in names:
             c.model.image_size = 56  # a multiple of the patch size 14
+    if "agpose" in names:
+        clash = [n for n in names if n in ABLATIONS]
+        if clash:
+            raise ValueError(f"config variant 'agpose' does not combine with {clash}")
+        _agpose_variant(c, tiny="runlocal" in names)
     for name in names:
         if name in ABLATIONS:
             c.model = _model_dict(ablation_config(model_config(c), name))
