@@ -149,7 +149,10 @@ def export_model(run, out_dir: str, *, dtype: str = "float32") -> dict[str, Any]
     if dtype == "bfloat16":
         tensors = {k: v.astype(_bfloat16()) if v.dtype.kind == "f" else v
                    for k, v in tensors.items()}  # fmt: skip
-    blob = save(tensors, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
+    model = _exported_model_section(run.config)
+    metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+                "model": json.dumps(model, sort_keys=True)}  # fmt: skip
+    blob = save(tensors, metadata=metadata)
     config = _config_json(run, blob, tensors, dtype)
     os.makedirs(out_dir, exist_ok=True)
     _write_atomic(os.path.join(out_dir, WEIGHTS_FILE), blob)
@@ -158,12 +161,19 @@ def export_model(run, out_dir: str, *, dtype: str = "float32") -> dict[str, Any]
     return config
 
 
+def _exported_model_section(run_config) -> dict[str, Any]:
+    """The run's `model` section as exported: every field, `dinov2_weights` emptied (a path of
+    the exporting machine; `dinov2_sha256` identifies the file)."""
+    model = json.loads(run_config.to_json())["model"]
+    model["dinov2_weights"] = ""
+    return model
+
+
 def _config_json(run, blob: bytes, tensors: dict, dtype: str) -> dict[str, Any]:
     from compose_jax.data import categories_of
 
     cfg = json.loads(run.config.to_json())
-    model = dict(cfg["model"])
-    model["dinov2_weights"] = ""  # a path of the exporting machine; the sha256 identifies it
+    model = _exported_model_section(run.config)
     dataset = cfg["data"]["dataset"]
     return {
         "format": FORMAT,
@@ -311,9 +321,25 @@ def load_pretrained(folder: str, *, dinov2_weights: str | None = None):
         raise _fail(folder, f"{type(e).__name__}: {one_line(e, 400)}") from e
     graphdef, params, frozen, rest = _split(model)
     _fill(folder, (params, rest), tensors, stored_dtype=config["weights"]["dtype"])
+    _same_network(folder, config["model"], path)
     model = nnx.merge(graphdef, params, frozen, rest)
     model.eval()
     return model, run_config, int(config["source"]["step"])
+
+
+def _same_network(folder: str, model: dict, path: str) -> None:
+    """config.json's `model` section is the one exported (kept in the checksummed file's
+    header): a field that changes no shape (e.g. num_keypoints) would change the outputs."""
+    from safetensors import safe_open
+
+    with safe_open(path, "numpy") as f:
+        exported = json.loads((f.metadata() or {}).get("model", "null"))
+    if not isinstance(exported, dict):
+        raise _fail(folder, f"{WEIGHTS_FILE} does not record the network it was exported with")
+    for key in sorted(set(exported) | set(model)):
+        if key != "dinov2_weights" and exported.get(key) != model.get(key):
+            raise _fail(folder, f"{CONFIG_FILE} has model.{key}={model.get(key)!r}, but the "
+                                f"weights were exported with {exported.get(key)!r}")  # fmt: skip
 
 
 def _fill(folder: str, states: tuple, tensors: dict[str, np.ndarray], *, stored_dtype: str):

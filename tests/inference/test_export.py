@@ -144,12 +144,16 @@ def test_load_gives_bitwise_the_checkpoint_outputs(ckpt, exported, reference):
 def test_config_that_does_not_fit_the_file_is_one_line(exported, tmp_path):
     folder, _ = exported
     cases = {}
-    for name in ("feature_dim", "missing", "shape"):
+    for name in ("feature_dim", "missing", "shape", "num_keypoints"):
         cases[name] = str(tmp_path / name)
         shutil.copytree(folder, cases[name])
     cfg_path = os.path.join(cases["feature_dim"], "config.json")
     cfg = json.load(open(cfg_path))
     cfg["model"]["feature_dim"] = 48
+    json.dump(cfg, open(cfg_path, "w"))
+    cfg_path = os.path.join(cases["num_keypoints"], "config.json")  # changes no shape
+    cfg = json.load(open(cfg_path))
+    cfg["model"]["num_keypoints"] = 16
     json.dump(cfg, open(cfg_path, "w"))
     tensors = load_file(os.path.join(folder, "model.safetensors"))
     key = "backbone.fp.0.mlp.linears.0.kernel"
@@ -162,6 +166,8 @@ def test_config_that_does_not_fit_the_file_is_one_line(exported, tmp_path):
         "missing": rf"model.safetensors lacks {key}, shape \({shape[0]}, {shape[1]}\) in the net",
         "shape": rf"{key} has shape \({shape[0] - 1}, {shape[1]}\) in model.safetensors but "
         rf"\({shape[0]}, {shape[1]}\) in the network of config.json$",
+        "num_keypoints": r"config.json has model.num_keypoints=16, but the weights were exported "
+        r"with 32$",
     }
     for name, pattern in expected.items():
         with pytest.raises(ValueError, match=pattern) as err:
