@@ -127,10 +127,8 @@ def _heads(model: AgPose, table):
     _seq("reconstructor.pos_enc", rec.pos_enc, (0, 2, 4), table)
     _seq("reconstructor.mlp", rec.mlp, (0, 2), table)
     _seq("reconstructor.shape_decoder", rec.shape_decoder, (0, 2, 4), table)
-    if model.config.use_rgb:
-        head = getattr(model.image_encoder, "head", None)
-        if model.config.image_encoder == "dinov2" and head is not None:
-            _linear("feature_mlp.0", head, table)
+    if model.config.use_rgb:  # the DINOv2 branch's trainable 1x1 conv
+        _linear("feature_mlp.0", model.image_encoder.head, table)
 
 
 def weight_table(model: AgPose) -> dict[str, object]:
@@ -167,9 +165,15 @@ def load_agpose(source, *, config: AgPoseConfig | None = None) -> AgPose:
         ``dinov2_weights`` must then name the released ViT-S/14).
 
     Raises:
-      ValueError: unknown, missing or mis-shaped keys (all named), or an unreadable file.
+      ValueError: unknown, missing or mis-shaped keys (all named), an unreadable file, or an
+        RGB-D config whose image branch is not DINOv2.
     """
     config = AgPoseConfig(use_rgb=True) if config is None else config
+    if config.use_rgb and config.image_encoder != "dinov2":
+        raise ValueError(
+            f"config.image_encoder={config.image_encoder!r}: the public AG-Pose checkpoints hold "
+            "the DINOv2 branch (feature_mlp), so load them with image_encoder='dinov2'"
+        )
     state = read_state_dict(source) if isinstance(source, str | os.PathLike) else dict(source)
     model = AgPose(config, rngs=nnx.Rngs(0))
     table = weight_table(model)

@@ -107,3 +107,12 @@ def test_agpose_variant_refuses_ablations_and_bad_arch():
     c.model.arch = "posenet"
     with pytest.raises(ValueError, match="posenet"):
         model_config(c)
+
+
+def test_load_agpose_refuses_a_non_dinov2_image_branch_and_names_missing_keys():
+    from compose_jax.models import agpose_tiny_config, load_agpose
+
+    with pytest.raises(ValueError, match="image_encoder='dinov2'"):
+        load_agpose({}, config=AgPoseConfig(use_rgb=True, image_encoder="small_cnn"))
+    with pytest.raises(ValueError, match=r"missing keys \['GAFA\.GAFA_blocks\.0\."):
+        load_agpose({"rgb_extractor.blocks.0.weight": np.zeros(3)}, config=agpose_tiny_config())
