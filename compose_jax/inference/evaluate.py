@@ -155,8 +155,7 @@ def evaluate_checkpoint(
     model, run_config, step = run.model, run.config, run.step  # the step actually restored
     mcfg = model_config(run_config)
     data_cfg = (config if config is not None else run_config).data
-    if preset is None:
-        preset = "housecat6d" if data_cfg.dataset == "housecat6d" else "dpdn"
+    preset = preset or dataset_preset(data_cfg.dataset)
     out_dir = out_dir or default_out_dir(workdir, model_dir, step) + (
         "" if split == "test" else f"_{split}")  # fmt: skip
     os.makedirs(out_dir, exist_ok=True)
@@ -196,6 +195,11 @@ def evaluate_checkpoint(
     summary["out_dir"] = out_dir
     summary["markdown"] = "\n".join(tables)
     return summary
+
+
+def dataset_preset(dataset: str) -> str:
+    """The evaluation preset `bin/evaluate` applies to a `config.data.dataset` by default."""
+    return "housecat6d" if dataset == "housecat6d" else "dpdn"
 
 
 def default_out_dir(workdir: str | None, model_dir: str | None, step: int) -> str:

@@ -171,6 +171,7 @@ def _exported_model_section(run_config) -> dict[str, Any]:
 
 def _config_json(run, blob: bytes, tensors: dict, dtype: str) -> dict[str, Any]:
     from compose_jax.data import categories_of
+    from compose_jax.inference.evaluate import dataset_preset
 
     cfg = json.loads(run.config.to_json())
     model = _exported_model_section(run.config)
@@ -186,7 +187,7 @@ def _config_json(run, blob: bytes, tensors: dict, dtype: str) -> dict[str, Any]:
             "dataset": dataset,
             "categories": list(categories_of(dataset)),
             "symmetric_categories": list(cfg["data"].get("symmetric_categories", [])),
-            "preset": "housecat6d" if dataset == "housecat6d" else "dpdn",
+            "preset": dataset_preset(dataset),
             "iou": "legacy",
             "tie_order": "stable",
         },
