@@ -8,7 +8,7 @@ copy of the public repository outside this one:
     git clone https://github.com/Leeiieeo/AG-Pose /tmp/agpose_public   # or any checkout
     python3 -m venv /tmp/agpose_venv
     /tmp/agpose_venv/bin/pip install torch==2.13.0 transformers safetensors numpy
-    /tmp/agpose_venv/bin/python tests/models/make_agpose_fixture.py /tmp/agpose_public COMMIT
+    /tmp/agpose_venv/bin/python tests/models/make_agpose_fixture.py /tmp/agpose_public COMMIT [OUT_DIR]
 
 What is replaced, and why (docs/agpose.md, "The equality test"):
 
@@ -216,7 +216,8 @@ def canonical(rot, cat):
     return rot @ np.array([[a / r, 0, -b / r], [0, 1, 0], [b / r, 0, a / r]])
 
 
-def main(public: str, commit: str):
+def build_public(public: str):
+    """The public ``Net`` (fixture sizes, generated parameters), its module and the loss config."""
     root = pathlib.Path(public).resolve()
     for sub in ("", "model", "model/pointnet2", "utils"):
         sys.path.insert(0, str(root / sub))
@@ -232,9 +233,21 @@ def main(public: str, commit: str):
     shapes = {k: tuple(v.shape) for k, v in net.state_dict().items() if "rgb_extractor" not in k}
     params = fw.generate_all(shapes)
     net.load_state_dict({k: torch.from_numpy(v) for k, v in params.items()}, strict=False)
+    return net, net_module, loss_cfg, shapes, params
 
-    rng = np.random.default_rng(0)
-    batch = make_batch(rng)
+
+def fixed_augmentation():
+    aug = {
+        "rotation": euler(np.deg2rad([12.0, -17.0, 8.0]))[None]
+        @ np.stack([euler(np.deg2rad([s * 3.0, 0, -s * 2.0])) for s in range(B)]),
+        "shift": np.array([[0.01, -0.015, 0.005], [-0.012, 0.004, 0.019], [0.0, 0.011, -0.007]]),
+        "scale": np.array([1.1, 0.9, 1.05]),
+    }
+    return {k: np.asarray(v, np.float32) for k, v in aug.items()}
+
+
+def add_inlier_mask(batch):
+    """nocs_dataset.py's pc_mask (outlier_th 0.1) and the canonical GT rotations."""
     rot_c = np.stack([canonical(r, c) for r, c in zip(batch["rotation"], CATEGORIES)])
     qo = (
         (batch["points"] - batch["translation"][:, None])
@@ -243,28 +256,27 @@ def main(public: str, commit: str):
     )
     d = np.linalg.norm(qo[:, :, None] - batch["model_points"][:, None], axis=-1).min(-1)
     batch["pc_mask"] = d < 0.1
+    return rot_c
+
+
+def _outputs(end_points, captured, keys):
+    out = {name: end_points[key] for name, key in keys.items()}
+    out["heat_map"] = captured["heat"]
+    return out
+
+
+def run_public(net, net_module, loss_cfg, batch, rot_c):
+    """BN calibration, then the eval and the training forward and the loss, without grad."""
     inputs = {
         "rgb": torch.from_numpy(batch["rgb"]).permute(0, 3, 1, 2).contiguous(),
         "pts": torch.from_numpy(batch["points"]),
         "choose": torch.from_numpy(batch["choose"]).long(),
         "category_label": torch.from_numpy(batch["category"]).long()[:, None],
     }
-    aug = {
-        "rotation": euler(np.deg2rad([12.0, -17.0, 8.0]))[None]
-        @ np.stack([euler(np.deg2rad([s * 3.0, 0, -s * 2.0])) for s in range(B)]),
-        "shift": np.array([[0.01, -0.015, 0.005], [-0.012, 0.004, 0.019], [0.0, 0.011, -0.007]]),
-        "scale": np.array([1.1, 0.9, 1.05]),
-    }
-    aug = {k: np.asarray(v, np.float32) for k, v in aug.items()}
-    net_module.generate_augmentation = lambda b: (
-        torch.from_numpy(aug["rotation"]),
-        torch.from_numpy(aug["shift"])[:, None, :],
-        torch.from_numpy(aug["scale"])[:, None],
-    )
     captured = {}
     net.IAKD.register_forward_hook(lambda m, i, o: captured.__setitem__("heat", o[1]))
     net.reconstructor.register_forward_hook(lambda m, i, o: captured.__setitem__("recon", o))
-
+    common = {"rotation": "pred_rotation", "translation": "pred_translation", "size": "pred_size"}
     with torch.no_grad():
         # BN statistics: one training pass with momentum 1 (running = this batch's statistics)
         for mod in net.modules():
@@ -279,29 +291,17 @@ def main(public: str, commit: str):
         }
         net.eval()
         ev = net(inputs)
-        c = batch["points"].mean(1, keepdims=True)
-        eval_out = {
-            "rotation": ev["pred_rotation"],
-            "translation": ev["pred_translation"],
-            "size": ev["pred_size"],
-            "keypoints": ev["pred_kpt_3d"],
-            "keypoint_nocs": ev["kpt_nocs"],
-            "heat_map": captured["heat"],
-            "reconstruction": captured["recon"][0].transpose(1, 2) + torch.from_numpy(c),
-            "recon_delta": captured["recon"][1],
-        }
+        eval_out = _outputs(
+            ev, captured, {**common, "keypoints": "pred_kpt_3d", "keypoint_nocs": "kpt_nocs"}
+        )
+        c = torch.from_numpy(batch["points"].mean(1, keepdims=True))
+        eval_out["reconstruction"] = captured["recon"][0].transpose(1, 2) + c
+        eval_out["recon_delta"] = captured["recon"][1]
         net.train()
         tr = net(inputs)
-        train_out = {
-            "rotation": tr["pred_rotation"],
-            "translation": tr["pred_translation"],
-            "size": tr["pred_size"],
-            "keypoints": tr["pred_kpt_3d"],
-            "keypoint_nocs": tr["pred_kpt_nocs"],
-            "heat_map": captured["heat"],
-            "reconstruction": tr["recon_model"],
-            "recon_delta": tr["recon_delta"],
-        }
+        keys = {**common, "keypoints": "pred_kpt_3d", "keypoint_nocs": "pred_kpt_nocs",
+                "reconstruction": "recon_model", "recon_delta": "recon_delta"}  # fmt: skip
+        train_out = _outputs(tr, captured, keys)
         tr.update(
             pts=inputs["pts"],
             translation_label=torch.from_numpy(batch["translation"]),
@@ -310,31 +310,48 @@ def main(public: str, commit: str):
             pc_mask=torch.from_numpy(batch["pc_mask"].astype(np.float32)),
         )
         losses = net_module.Loss(loss_cfg)(tr)
+    return buffers, eval_out, train_out, losses
 
-    OUT.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(OUT / "inputs.npz", **batch, **{"aug_" + k: v for k, v in aug.items()})
-    np.savez_compressed(OUT / "buffers.npz", **buffers)
+
+def save(out_dir, batch, aug, buffers, eval_out, train_out, losses, shapes, params, commit):
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_dir / "inputs.npz", **batch, **{"aug_" + k: v for k, v in aug.items()})
+    np.savez_compressed(out_dir / "buffers.npz", **buffers)
     outs = {"eval_" + k: v.numpy() for k, v in eval_out.items()}
     outs.update({"train_" + k: v.numpy() for k, v in train_out.items()})
     outs.update({k: np.float32(v.item()) for k, v in losses.items()})
-    np.savez_compressed(OUT / "outputs.npz", **outs)
+    np.savez_compressed(out_dir / "outputs.npz", **outs)
     meta = {
         "shapes": {k: list(v) for k, v in shapes.items()},
         "generated_sha256": fw.digest(params),
-        "generated_moments": fw.moments(params),
         "centers": CENTERS,
         "image_size": IMG,
         "dinov2": "tests/models/fixtures/dinov2/plain",
     }
-    (OUT / "params.json").write_text(json.dumps(meta, indent=1) + "\n")
+    (out_dir / "params.json").write_text(json.dumps(meta, indent=1) + "\n")
     import transformers
 
-    (OUT / "VERSIONS.txt").write_text(
+    (out_dir / "VERSIONS.txt").write_text(
         f"Leeiieeo/AG-Pose {commit}\ntorch {torch.__version__}\n"
         f"transformers {transformers.__version__}\nnumpy {np.__version__}\n"
     )
-    print({k: float(v) for k, v in losses.items()})
+
+
+def main(public: str, commit: str, out_dir: str | None = None):
+    net, net_module, loss_cfg, shapes, params = build_public(public)
+    batch = make_batch(np.random.default_rng(0))
+    rot_c = add_inlier_mask(batch)
+    aug = fixed_augmentation()
+    net_module.generate_augmentation = lambda b: (
+        torch.from_numpy(aug["rotation"]),
+        torch.from_numpy(aug["shift"])[:, None, :],
+        torch.from_numpy(aug["scale"])[:, None],
+    )
+    results = run_public(net, net_module, loss_cfg, batch, rot_c)
+    out = pathlib.Path(out_dir) if out_dir else OUT
+    save(out, batch, aug, *results, shapes, params, commit)
+    print({k: float(v) for k, v in results[3].items()})
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    main(*sys.argv[1:4])
