@@ -324,6 +324,7 @@ def save(out_dir, batch, aug, buffers, eval_out, train_out, losses, shapes, para
     meta = {
         "shapes": {k: list(v) for k, v in shapes.items()},
         "generated_sha256": fw.digest(params),
+        "generated_moments": fw.moments(params),
         "centers": CENTERS,
         "image_size": IMG,
         "dinov2": "tests/models/fixtures/dinov2/plain",
