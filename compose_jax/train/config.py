@@ -34,6 +34,7 @@ from compose_jax.models import (
     tiny_config,
 )
 from compose_jax.models.agpose_config import AGPOSE_ARCH
+from compose_jax.models.two_stage import TWO_STAGE_ARCH, TwoStageConfig
 
 __all__ = [
     "LOSS_DEFAULTS",
@@ -54,7 +55,15 @@ DATASETS = ("procedural", "camera25", "real275", "housecat6d", "meshes")  # docs
 FILL_HOLES = ("auto", "on", "off")
 
 # Variants understood by every config file, besides the ablation names of the model (ABLATIONS).
-VARIANTS = ("depth", "rgbd", "runlocal", "agpose")
+VARIANTS = (
+    "depth",
+    "rgbd",
+    "runlocal",
+    "agpose",
+    "completion_only",
+    "two_stage_separate",
+    "two_stage_joint",
+)
 
 # `config.loss`: the objective's settings (paper §3.4: L_all = 15 L_com + L_score + 2 L_corr +
 # L_geo). They live with the training run, not the network: they change no parameter shape.
@@ -94,16 +103,20 @@ def _model_dict(cfg: ComPoseConfig) -> dict:
 
 
 def model_config(config: ml_collections.ConfigDict) -> ComPoseConfig:
-    """The ComPoseConfig of a run config (raises ValueError for inconsistent fields); an
-    AgPoseConfig for `model.arch = "agpose"`."""
+    """The ComPoseConfig of a run config (raises ValueError for inconsistent fields); a
+    TwoStageConfig for `model.arch = "two_stage"`."""
     given = dict(config.model)
+    if given.get("arch") == TWO_STAGE_ARCH:
+        return _two_stage_config(given)
     arch = given.pop("arch", "compose")
     if arch == AGPOSE_ARCH:
         from compose_jax.models import AgPoseConfig
 
         return _dataclass_of(AgPoseConfig, given, "config.model")
     if arch != "compose":
-        raise ValueError(f"config.model.arch must be 'compose' or {AGPOSE_ARCH!r}, got {arch!r}")
+        raise ValueError(
+            f"config.model.arch must be 'compose', {AGPOSE_ARCH!r} or {TWO_STAGE_ARCH!r}, got {arch!r}"
+        )
     return _dataclass_of(ComPoseConfig, given, "config.model")
 
 
@@ -113,6 +126,45 @@ def _dataclass_of(cls, given: dict, where: str):
     if unknown:
         raise ValueError(f"{where} has fields {cls.__name__} does not know: {unknown}")
     return cls(**{k: to_tuples(v) for k, v in given.items()})
+
+
+# `model.arch = "two_stage"` (models/two_stage.py, docs/compare.md): `model` holds the ComPose
+# fields of the completion stage, `two_stage_mode`, `stage1_weights` and `pose` (AgPoseConfig)
+_TWO_STAGE_KEYS = ("arch", "two_stage_mode", "stage1_weights", "pose")
+TWO_STAGE_VARIANTS = ("completion_only", "two_stage_separate", "two_stage_joint")
+
+
+def _two_stage_config(given: dict) -> TwoStageConfig:
+    from compose_jax.models import AgPoseConfig
+
+    front = {k: v for k, v in given.items() if k not in _TWO_STAGE_KEYS}
+    pose = dict(given.get("pose") or {})
+    return TwoStageConfig(
+        completion=_dataclass_of(ComPoseConfig, front, "config.model"),
+        pose=_dataclass_of(AgPoseConfig, pose, "config.model.pose"),
+        mode=given.get("two_stage_mode", "joint"),
+        stage1_weights=given.get("stage1_weights", ""),
+    )
+
+
+def _two_stage_variant(c: ml_collections.ConfigDict, name: str, *, tiny: bool) -> None:
+    """`completion_only`: stage 1 of the separate pipeline, ComPose's completion trained alone
+    (L_com + L_score; the pose weights 0, no relation encoding: the two-stage pipeline runs only
+    the completion path). `two_stage_separate` / `two_stage_joint`: the cascade with AG-Pose
+    (D = 128 depth-only; tiny widths after `runlocal`)."""
+    c.model.relation_encoding, c.model.relation_consistency = False, False
+    if name == "completion_only":
+        com, score = tuple(c.loss.weights)[:2]
+        c.loss.weights = (com, score, 0.0, 0.0)
+        return
+    # AG-Pose as the `agpose` variant builds it from this network: the shared fields (points,
+    # categories, PointNet++ widths) kept, so it takes N = num_points points of P_com
+    pose = ml_collections.ConfigDict({"model": c.model.to_dict()})
+    _agpose_variant(pose, tiny=tiny)
+    c.model.arch = TWO_STAGE_ARCH
+    c.model.two_stage_mode = "separate" if name == "two_stage_separate" else "joint"
+    c.model.stage1_weights = ""
+    c.model.pose = ml_collections.ConfigDict({k: v for k, v in pose.model.items() if k != "arch"})
 
 
 def _agpose_variant(c: ml_collections.ConfigDict, *, tiny: bool) -> None:
@@ -258,8 +310,14 @@ def apply_variants(c: ml_collections.ConfigDict, arg: str | None) -> ml_collecti
         c.model.image_encoder = "dinov2"  # AG-Pose's image branch (docs/architecture.md §3)
         if "runlocal" in names:
             c.model.image_size = 56  # a multiple of the patch size 14
+    staged = [n for n in names if n in TWO_STAGE_VARIANTS]
+    if len(staged) > 1 or (staged and any(n in ABLATIONS for n in names)):
+        raise ValueError(f"config variant {staged[0]!r} combines with no ablation or other "
+                         f"two-stage variant, got {arg!r}")  # fmt: skip
+    for name in staged:
+        _two_stage_variant(c, name, tiny="runlocal" in names)
     if "agpose" in names:
-        clash = [n for n in names if n in ABLATIONS]
+        clash = [n for n in names if n in ABLATIONS or n in TWO_STAGE_VARIANTS]
         if clash:
             raise ValueError(f"config variant 'agpose' does not combine with {clash}")
         _agpose_variant(c, tiny="runlocal" in names)
