@@ -4,7 +4,8 @@ inputs, score it with the metric library (`compose_jax.evaluators`), time it.
   runs       `open_run(workdir, step=None) -> Run(model, config, step, workdir)`,
              `open_pretrained(folder)` (the same `Run`), `open_model` / `read_model_config`
              (either), `read_run_config`, `readable_checkpoint`
-  export     `export_run` (bin/export), `load_pretrained`: model.safetensors + config.json
+  export     `export_run` (bin/export): model.safetensors (or shards) + config.json
+  pretrained `load_pretrained`, `read_pretrained_config`: an export folder read and checked
   predictor  `Predictor` (`Predictor.from_pretrained(folder)`): batched, jitted inference on
              lists of per-instance inputs
   frames     test frames of each dataset (procedural, NOCS detections, HouseCat6D)

@@ -51,7 +51,7 @@ class Predictor:
             its recorded sha256; required there).
 
         Raises:
-          FileNotFoundError / ValueError: see `compose_jax.inference.export.load_pretrained`.
+          FileNotFoundError / ValueError: see `compose_jax.inference.pretrained.load_pretrained`.
         """
         from compose_jax.inference.runs import open_pretrained
 

@@ -88,9 +88,9 @@ def open_pretrained(folder: str, *, dinov2_weights: str | None = None) -> Run:
     model, data, loss (defaults) and seed; `step` is the step it was exported from.
 
     Raises:
-      FileNotFoundError / ValueError: see `export.load_pretrained`.
+      FileNotFoundError / ValueError: see `pretrained.load_pretrained`.
     """
-    from compose_jax.inference.export import load_pretrained
+    from compose_jax.inference.pretrained import load_pretrained
 
     model, config, step = load_pretrained(folder, dinov2_weights=dinov2_weights)
     return Run(model, config, step, os.path.abspath(folder))
@@ -122,7 +122,7 @@ def read_model_config(workdir: str | None = None, *, model_dir: str | None = Non
     (its config.json), without loading the network."""
     _one_source(workdir, model_dir, step)
     if model_dir:
-        from compose_jax.inference.export import pretrained_run_config, read_pretrained_config
+        from compose_jax.inference.pretrained import pretrained_run_config, read_pretrained_config
 
         return pretrained_run_config(read_pretrained_config(model_dir))
     return read_run_config(workdir, step)

@@ -23,8 +23,9 @@ from compose_jax import models, train
 from compose_jax.checkpoint import Checkpointer, checkpoint_dir
 from compose_jax.data import CATEGORIES
 from compose_jax.inference import Predictor, open_model, open_run
-from compose_jax.inference.export import export_model, flat_weights, load_pretrained
+from compose_jax.inference.export import export_model, flat_weights
 from compose_jax.inference.predict import sample_cloud
+from compose_jax.inference.pretrained import load_pretrained
 from compose_jax.train.state import state_to_tree
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -255,3 +256,27 @@ def test_evaluate_model_writes_where_it_can(exported, tmp_path, monkeypatch):
     (res,) = read_result_pickle(tmp_path / "runs/eval_tiny/results_plain/results_test_0000.pkl")
     assert len(res["pred_RTs"]) > 0 and np.isfinite(res["pred_RTs"]).all()
     assert sorted(os.listdir(exported[0])) == ["config.json", "model.safetensors"]  # untouched
+
+
+def test_sharded_export_loads_bitwise_and_checks_each_file(ckpt, reference, tmp_path):
+    folder = str(tmp_path / "sharded")
+    config = export_model(ckpt, folder, max_file_mb=0.2)  # 0.56 MB of tensors
+    names = [f["file"] for f in config["weights"]["files"]]
+    assert len(names) == 3 and names[0] == "model-00001-of-00003.safetensors"
+    assert sorted(os.listdir(folder)) == sorted(["config.json", *names])
+    keys = [set(load_file(os.path.join(folder, n))) for n in names]
+    assert set().union(*keys) == set(flat_weights(ckpt.model)) and sum(map(len, keys)) == 358
+    assert all(os.path.getsize(os.path.join(folder, n)) < 0.2e6 + 40_000 for n in names)
+    out = Predictor.from_pretrained(folder, batch_size=2)(INPUTS)
+    assert all(out[k].tobytes() == v.tobytes() for k, v in reference.items())
+    path = os.path.join(folder, names[1])
+    blob = bytearray(open(path, "rb").read())
+    blob[-5] ^= 1
+    open(path, "wb").write(bytes(blob))
+    with pytest.raises(ValueError, match=rf"{names[1]} has sha256 \w+, but config.json"):
+        load_pretrained(folder)
+    os.remove(path)
+    with pytest.raises(FileNotFoundError, match=f"holds no {names[1]}"):
+        load_pretrained(folder)
+    export_model(ckpt, folder)  # one file again: the shards of the earlier export are removed
+    assert sorted(os.listdir(folder)) == ["config.json", "model.safetensors"]
