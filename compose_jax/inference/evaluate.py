@@ -168,6 +168,7 @@ def evaluate_checkpoint(
     if model_dir:
         summary["model"] = run.workdir  # the export folder; "step" is the step it came from
     tables, metrics = [], {}
+    method = METHOD_NAMES.get(getattr(mcfg, "arch", "compose"), "ComPose")  # the tables' row name
     for name, occ in passes.items():
         frames = make_frames(data_cfg, mcfg, occlusion=occ, num_frames=num_frames, split=split)
         m, comp, examples = run_pass(predictor, frames, os.path.join(out_dir, f"results_{name}"),
@@ -178,14 +179,14 @@ def evaluate_checkpoint(
         summary[f"completion_{name}_skipped"] = dict(comp.skipped)
         tables.append(f"## {name} ({'OccAug %.0f%%' % (100 * occ) if occ else 'no occlusion'})\n\n"
                       + nocs_table_markdown(m))  # fmt: skip
-        tables.append(completion_table_markdown({f"ComPose ({name})": comp.table()["mean"]}))
+        tables.append(completion_table_markdown({f"{method} ({name})": comp.table()["mean"]}))
         tables.append(completion_class_table_markdown(comp))
         if name == "plain":
             _pictures(m, examples, out_dir)
     if "occaug" in metrics:
         summary["occaug_drop_percent"] = relative_drop(metrics["plain"], metrics["occaug"])
         tables.append("## OccAug\n\n" + occlusion_table_markdown(
-            {"ComPose": (metrics["plain"], metrics["occaug"])}))  # fmt: skip
+            {method: (metrics["plain"], metrics["occaug"])}))  # fmt: skip
     if speed:
         summary["speed"] = _speed(predictor, data_cfg, mcfg, batch_size, tables)
     with open(os.path.join(out_dir, "metrics.json"), "w") as f:
@@ -195,6 +196,10 @@ def evaluate_checkpoint(
     summary["out_dir"] = out_dir
     summary["markdown"] = "\n".join(tables)
     return summary
+
+
+# the network's name in the tables, by `model.arch` (a ComPoseConfig has none)
+METHOD_NAMES = {"compose": "ComPose", "agpose": "AG-Pose", "two_stage": "completion-then-pose"}
 
 
 def dataset_preset(dataset: str) -> str:
