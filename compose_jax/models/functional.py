@@ -55,21 +55,15 @@ def apply(model: ComPose, batch: Mapping[str, jax.Array], *, key: jax.Array | No
     train/eval mode is the caller's. ``key``: the random key of an ``AgPose`` training forward
     (its in-network augmentation); ComPose draws nothing and ignores it. Returns the network's
     output (``ComPoseOutput`` or ``AgPoseOutput``)."""
-    if isinstance(model, AgPose | TwoStage):  # both draw AG-Pose's training augmentation
-        return model(
-            batch["points"],
-            batch["category"],
-            rgb=batch.get("rgb"),
-            choose=batch.get("choose"),
-            image_features=batch.get("image_features"),
-            key=key,
-        )
+    # AgPose and TwoStage draw AG-Pose's training augmentation from ``key``; ComPose takes none
+    extra = {"key": key} if isinstance(model, AgPose | TwoStage) else {}
     return model(
         batch["points"],
         batch["category"],
         rgb=batch.get("rgb"),
         choose=batch.get("choose"),
         image_features=batch.get("image_features"),
+        **extra,
     )
 
 
