@@ -97,16 +97,7 @@ class AgPose(nnx.Module):
         if not isinstance(config, AgPoseConfig):
             raise ValueError(f"config must be an AgPoseConfig, got {type(config).__name__}")
         self.config = config
-        self.pts_extractor = PointNet2MSG(
-            centers=config.sa_centers,
-            radii=config.sa_radii,
-            nsamples=config.sa_nsamples,
-            sa_mlps=config.sa_mlps,
-            fp_mlps=config.fp_mlps,
-            bn_momentum=config.bn_momentum,
-            skip_small_norm=config.fps_skip_small_norm,
-            rngs=rngs,
-        )
+        self.pts_extractor = PointNet2MSG.from_config(config, rngs=rngs)
         if config.use_rgb:
             self.image_encoder = build_image_encoder(config, rngs=rngs)
         self.iakd = KeypointDetector(config, rngs=rngs)

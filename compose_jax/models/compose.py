@@ -93,16 +93,7 @@ class ComPose(nnx.Module):
     def __init__(self, config: ComPoseConfig, *, rngs: nnx.Rngs):
         self.config = config
         d = config.feature_dim
-        self.backbone = PointNet2MSG(
-            centers=config.sa_centers,
-            radii=config.sa_radii,
-            nsamples=config.sa_nsamples,
-            sa_mlps=config.sa_mlps,
-            fp_mlps=config.fp_mlps,
-            bn_momentum=config.bn_momentum,
-            skip_small_norm=config.fps_skip_small_norm,
-            rngs=rngs,
-        )
+        self.backbone = PointNet2MSG.from_config(config, rngs=rngs)
         c_in = self.backbone.out_channels
         if config.use_rgb:
             self.image_encoder = build_image_encoder(config, rngs=rngs)

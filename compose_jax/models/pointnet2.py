@@ -321,6 +321,22 @@ class PointNet2MSG(nnx.Module):
         self.fp = nnx.List(fp)
         self.out_channels = c_in
 
+    @classmethod
+    def from_config(cls, config, *, rngs: nnx.Rngs) -> PointNet2MSG:
+        """The backbone a network config describes: its ``sa_centers``, ``sa_radii``,
+        ``sa_nsamples``, ``sa_mlps``, ``fp_mlps``, ``bn_momentum`` and ``fps_skip_small_norm``
+        (the fields ``ComPoseConfig`` and ``AgPoseConfig`` share)."""
+        return cls(
+            centers=config.sa_centers,
+            radii=config.sa_radii,
+            nsamples=config.sa_nsamples,
+            sa_mlps=config.sa_mlps,
+            fp_mlps=config.fp_mlps,
+            bn_momentum=config.bn_momentum,
+            skip_small_norm=config.fps_skip_small_norm,
+            rngs=rngs,
+        )
+
     def __call__(self, xyz: jax.Array) -> jax.Array:
         """xyz: (B, N, 3) float32 centred points in metres -> (B, N, out_channels) float32."""
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
