@@ -16,7 +16,15 @@ from __future__ import annotations
 
 import dataclasses
 
-from compose_jax.models.config import DINOV2_PATCH, DINOV2_VARIANTS, _check_choice
+from compose_jax.models.config import (
+    _TINY_SHARED,
+    FP_MLPS,
+    SA_CENTERS,
+    SA_MLPS,
+    SA_NSAMPLES,
+    SA_RADII,
+    _check_backbone,
+)
 
 AGPOSE_ARCH = "agpose"
 
@@ -37,21 +45,11 @@ class AgPoseConfig:
     dinov2_variant: str = "vits14"
     dinov2_sha256: str = ""
     # --- PointNet++ MSG (model/modules.py: identical to ComPose's backbone) --------------------
-    sa_centers: tuple[int, ...] = (512, 256, 128, 64)
-    sa_radii: tuple[tuple[float, ...], ...] = (
-        (0.01, 0.02),
-        (0.02, 0.04),
-        (0.04, 0.08),
-        (0.08, 0.16),
-    )
-    sa_nsamples: tuple[int, ...] = (16, 32)
-    sa_mlps: tuple[tuple[int, ...], ...] = (
-        (16, 16, 32),
-        (32, 32, 64),
-        (64, 64, 128),
-        (128, 128, 256),
-    )
-    fp_mlps: tuple[tuple[int, ...], ...] = ((512, 512), (256, 256), (256, 256), (128, 128))
+    sa_centers: tuple[int, ...] = SA_CENTERS
+    sa_radii: tuple[tuple[float, ...], ...] = SA_RADII
+    sa_nsamples: tuple[int, ...] = SA_NSAMPLES
+    sa_mlps: tuple[tuple[int, ...], ...] = SA_MLPS
+    fp_mlps: tuple[tuple[int, ...], ...] = FP_MLPS
     # the CUDA FPS kernel never picks a point with |p|^2 <= 1e-3 after the first: on, as the
     # public code runs it
     fps_skip_small_norm: bool = True
@@ -79,21 +77,7 @@ class AgPoseConfig:
     aug_scale: tuple[float, float] = (0.8, 1.2)
 
     def __post_init__(self):
-        if self.use_rgb and self.image_encoder == "dinov2":
-            _check_choice("dinov2_variant", self.dinov2_variant, DINOV2_VARIANTS)
-            if self.image_size % DINOV2_PATCH:
-                raise ValueError(
-                    f"image_encoder='dinov2' needs image_size a multiple of {DINOV2_PATCH}, got "
-                    f"{self.image_size}"
-                )
-        n_levels = len(self.sa_centers)
-        for name in ("sa_radii", "sa_mlps", "fp_mlps"):
-            if len(getattr(self, name)) != n_levels:
-                raise ValueError(
-                    f"{name} needs one entry per SA level ({n_levels}), got {getattr(self, name)!r}"
-                )
-        if max(self.sa_centers) > self.num_points:
-            raise ValueError(f"sa_centers {self.sa_centers} exceed num_points={self.num_points}")
+        _check_backbone(self)  # the image branch and PointNet++ checks ComPoseConfig makes
         if self.feature_dim % self.num_head:
             raise ValueError(
                 f"feature_dim={self.feature_dim} not divisible by num_head={self.num_head}"
@@ -124,15 +108,7 @@ class AgPoseConfig:
 def agpose_tiny_config(**overrides) -> AgPoseConfig:
     """Small widths for tests and smoke runs: N = 128, fewer SA centres, 16 keypoints."""
     base = dict(
-        num_points=128,
-        image_size=32,
-        image_feature_dim=16,
-        cnn_widths=(8, 16),
-        sa_centers=(64, 32, 16, 8),
-        sa_nsamples=(8, 16),
-        sa_radii=((0.02, 0.04), (0.04, 0.08), (0.08, 0.16), (0.16, 0.32)),
-        sa_mlps=((8, 8, 16), (16, 16, 32), (32, 32, 32), (32, 32, 32)),
-        fp_mlps=((32, 32), (32, 32), (32, 32), (32, 32)),
+        _TINY_SHARED,  # the shared fields' widths of tiny_config
         kpt_num=16,
         iakd_block_num=2,
         gafa_K=(8, 16),

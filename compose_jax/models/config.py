@@ -20,6 +20,27 @@ SIZE_SOURCES = ("completion", "nocs")
 DINOV2_VARIANTS = (*DINOV2_NAMES, "file")
 DINOV2_PATCH = 14
 
+# PointNet++ MSG defaults (docs/architecture.md §2); AG-Pose's backbone has the same widths
+# (Leeiieeo/AG-Pose: model/modules.py), so ComPoseConfig and AgPoseConfig share them
+SA_CENTERS = (512, 256, 128, 64)
+SA_RADII = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
+SA_NSAMPLES = (16, 32)  # per scale, same at every level
+SA_MLPS = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256))
+FP_MLPS = ((512, 512), (256, 256), (256, 256), (128, 128))
+
+# the small widths of the fields both networks share (tiny_config, agpose_tiny_config)
+_TINY_SHARED = dict(
+    num_points=128,
+    image_size=32,
+    image_feature_dim=16,
+    cnn_widths=(8, 16),
+    sa_centers=(64, 32, 16, 8),
+    sa_nsamples=(8, 16),
+    sa_radii=((0.02, 0.04), (0.04, 0.08), (0.08, 0.16), (0.16, 0.32)),
+    sa_mlps=((8, 8, 16), (16, 16, 32), (32, 32, 32), (32, 32, 32)),
+    fp_mlps=((32, 32), (32, 32), (32, 32), (32, 32)),
+)
+
 
 @dataclasses.dataclass(frozen=True)
 class ComPoseConfig:
@@ -44,21 +65,11 @@ class ComPoseConfig:
     dinov2_variant: str = "vits14"
     dinov2_sha256: str = ""
     # --- PointNet++ MSG (docs/architecture.md §2) ------------------------------------------------
-    sa_centers: tuple[int, ...] = (512, 256, 128, 64)
-    sa_radii: tuple[tuple[float, ...], ...] = (
-        (0.01, 0.02),
-        (0.02, 0.04),
-        (0.04, 0.08),
-        (0.08, 0.16),
-    )
-    sa_nsamples: tuple[int, ...] = (16, 32)  # per scale, same at every level
-    sa_mlps: tuple[tuple[int, ...], ...] = (
-        (16, 16, 32),
-        (32, 32, 64),
-        (64, 64, 128),
-        (128, 128, 256),
-    )
-    fp_mlps: tuple[tuple[int, ...], ...] = ((512, 512), (256, 256), (256, 256), (128, 128))
+    sa_centers: tuple[int, ...] = SA_CENTERS
+    sa_radii: tuple[tuple[float, ...], ...] = SA_RADII
+    sa_nsamples: tuple[int, ...] = SA_NSAMPLES
+    sa_mlps: tuple[tuple[int, ...], ...] = SA_MLPS
+    fp_mlps: tuple[tuple[int, ...], ...] = FP_MLPS
     fps_skip_small_norm: bool = False  # CUDA-kernel quirk (§2), off by default
     bn_momentum: float = 0.9  # Flax convention (PyTorch 0.1)
     # --- attention --------------------------------------------------------------------------
@@ -101,25 +112,7 @@ class ComPoseConfig:
         _check_choice("nocs_head", self.nocs_head, NOCS_HEADS)
         _check_choice("size_from", self.size_from, SIZE_SOURCES)
         _check_choice("matmul_dtype", self.matmul_dtype, MATMUL_DTYPES)
-        if self.use_rgb and self.image_encoder == "dinov2":
-            _check_choice("dinov2_variant", self.dinov2_variant, DINOV2_VARIANTS)
-            if self.image_size % DINOV2_PATCH:
-                raise ValueError(
-                    f"image_encoder='dinov2' needs image_size a multiple of the patch size "
-                    f"{DINOV2_PATCH} (224 gives AG-Pose's 16 x 16 grid), got {self.image_size}"
-                )
-        n_levels = len(self.sa_centers)
-        for name in ("sa_radii", "sa_mlps", "fp_mlps"):
-            if len(getattr(self, name)) != n_levels:
-                raise ValueError(
-                    f"{name} needs one entry per SA level ({n_levels}), got {getattr(self, name)!r}"
-                )
-        if any(len(r) != len(self.sa_nsamples) for r in self.sa_radii):
-            raise ValueError(
-                f"each sa_radii entry needs {len(self.sa_nsamples)} radii, got {self.sa_radii!r}"
-            )
-        if max(self.sa_centers) > self.num_points:
-            raise ValueError(f"sa_centers {self.sa_centers} exceed num_points={self.num_points}")
+        _check_backbone(self)
         if self.feature_dim % self.num_heads:
             raise ValueError(
                 f"feature_dim={self.feature_dim} not divisible by num_heads={self.num_heads}"
@@ -153,6 +146,31 @@ def _check_choice(name, value, choices):
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
+def _check_backbone(config) -> None:
+    """The checks of the fields ``ComPoseConfig`` and ``AgPoseConfig`` share: the frozen DINOv2
+    image branch, the PointNet++ levels (one entry per SA level, one radius per scale) and SA
+    centres within the input points."""
+    if config.use_rgb and config.image_encoder == "dinov2":
+        _check_choice("dinov2_variant", config.dinov2_variant, DINOV2_VARIANTS)
+        if config.image_size % DINOV2_PATCH:
+            raise ValueError(
+                f"image_encoder='dinov2' needs image_size a multiple of the patch size "
+                f"{DINOV2_PATCH} (224 gives AG-Pose's 16 x 16 grid), got {config.image_size}"
+            )
+    n_levels = len(config.sa_centers)
+    for name in ("sa_radii", "sa_mlps", "fp_mlps"):
+        if len(getattr(config, name)) != n_levels:
+            raise ValueError(
+                f"{name} needs one entry per SA level ({n_levels}), got {getattr(config, name)!r}"
+            )
+    if any(len(r) != len(config.sa_nsamples) for r in config.sa_radii):
+        raise ValueError(
+            f"each sa_radii entry needs {len(config.sa_nsamples)} radii, got {config.sa_radii!r}"
+        )
+    if max(config.sa_centers) > config.num_points:
+        raise ValueError(f"sa_centers {config.sa_centers} exceed num_points={config.num_points}")
+
+
 def rgbd_config(**overrides) -> ComPoseConfig:
     """The RGB-D network: D = 256, small CNN image encoder trained from scratch."""
     return ComPoseConfig(**{"use_rgb": True, "feature_dim": 256, **overrides})
@@ -161,16 +179,8 @@ def rgbd_config(**overrides) -> ComPoseConfig:
 def tiny_config(**overrides) -> ComPoseConfig:
     """Small widths for tests: N=128 points, D=32, fewer SA centres; same structure."""
     base = dict(
-        num_points=128,
+        _TINY_SHARED,
         feature_dim=32,
-        image_size=32,
-        image_feature_dim=16,
-        cnn_widths=(8, 16),
-        sa_centers=(64, 32, 16, 8),
-        sa_nsamples=(8, 16),
-        sa_radii=((0.02, 0.04), (0.04, 0.08), (0.08, 0.16), (0.16, 0.32)),
-        sa_mlps=((8, 8, 16), (16, 16, 32), (32, 32, 32), (32, 32, 32)),
-        fp_mlps=((32, 32), (32, 32), (32, 32), (32, 32)),
         pe_hidden=32,
         num_missing=32,
         num_visible=16,
