@@ -28,8 +28,8 @@ from compose_jax.data.label_check import check_class_ids, check_labels
 from compose_jax.data.model_check import check_model_points, mug_shift_x
 from compose_jax.data.safe_pickle import require_keys, safe_load
 from compose_jax.data.sample import (
-    INPUT_CLOUDS,
     backproject,
+    check_input_cloud,
     extract_instance,
     frame_samples,
     point_set_surface,
@@ -114,14 +114,7 @@ class NocsDataset:
     input_cloud: str = "partial"
 
     def __post_init__(self):
-        if self.input_cloud not in INPUT_CLOUDS:
-            raise ValueError(
-                f"input_cloud: expected one of {INPUT_CLOUDS}, got {self.input_cloud!r}"
-            )
-        if self.input_cloud == "complete" and self.with_rgb:
-            raise ValueError(
-                "input_cloud='complete' (the oracle) is depth-only: with_rgb must be False"
-            )
+        check_input_cloud(self.input_cloud, with_rgb=self.with_rgb)
         if self.source not in ("camera", "real"):
             raise ValueError(f"source: expected 'camera' or 'real', got {self.source!r}")
         for name, val, ok in (

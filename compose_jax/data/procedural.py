@@ -22,7 +22,7 @@ from compose_jax.data.clutter import (
 )
 from compose_jax.data.depth_fill import fill_depth_holes
 from compose_jax.data.masks import mask_perturbation
-from compose_jax.data.sample import INPUT_CLOUDS, frame_samples, mesh_surface
+from compose_jax.data.sample import check_input_cloud, frame_samples, mesh_surface
 from compose_jax.data.scenes import cached_shape, make_scene
 from compose_jax.data.shapes import sample_model_points
 
@@ -97,14 +97,7 @@ class ProceduralDataset:
                 f"clutter: split {self.split!r} has a fixed definition and takes no clutter "
                 f"knob, got {self.clutter}"
             )
-        if self.input_cloud not in INPUT_CLOUDS:
-            raise ValueError(
-                f"input_cloud: expected one of {INPUT_CLOUDS}, got {self.input_cloud!r}"
-            )
-        if self.input_cloud == "complete" and self.with_rgb:
-            raise ValueError(
-                "input_cloud='complete' (the oracle) is depth-only: with_rgb must be False"
-            )
+        check_input_cloud(self.input_cloud, with_rgb=self.with_rgb)
         if self.num_frames is not None and self.num_frames <= 0:
             raise ValueError(f"num_frames: expected > 0 or None, got {self.num_frames}")
         if len(self.image_size) != 2 or min(self.image_size) < 16:

@@ -24,6 +24,17 @@ from compose_jax.data.augment import augment_sample, occlude_mask
 INPUT_CLOUDS = ("partial", "complete")  # the network's input: observed points, or the oracle's
 
 
+def check_input_cloud(input_cloud, *, with_rgb=False):
+    """ValueError unless ``input_cloud`` is one of ``INPUT_CLOUDS`` and, for the oracle
+    ("complete"), ``with_rgb`` is False (the datasets' check of their ``input_cloud`` field)."""
+    if input_cloud not in INPUT_CLOUDS:
+        raise ValueError(f"input_cloud: expected one of {INPUT_CLOUDS}, got {input_cloud!r}")
+    if input_cloud == "complete" and with_rgb:
+        raise ValueError(
+            "input_cloud='complete' (the oracle) is depth-only: with_rgb must be False"
+        )
+
+
 def mask_bbox(mask):
     """[y1, x1, y2, x2] (y2/x2 exclusive) int32 of a (H, W) bool mask, or None when empty."""
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
@@ -259,8 +270,7 @@ def frame_samples(
       (samples, skipped): the sample dicts and the number of instances skipped (<= 16 valid
       pixels after masking and occlusion).
     """
-    if input_cloud not in INPUT_CLOUDS:
-        raise ValueError(f"input_cloud: expected one of {INPUT_CLOUDS}, got {input_cloud!r}")
+    check_input_cloud(input_cloud)  # the RGB case is refused below, naming `color`
     oracle = input_cloud == "complete"
     if oracle and color is not None:
         raise ValueError(
