@@ -36,11 +36,12 @@ class MeshDataset(ProceduralDataset):
     """
 
     mesh_root: str = ""
-    orientation: tuple = ()
-    strict: bool = False
-    size_range: tuple = (1e-3, 1e4)
-    max_nonmanifold: float = 0.05
-    cache: bool = True
+    # the loading options (``options``) default to MeshOptions' own: one place for the limits
+    orientation: tuple = MeshOptions.orientation
+    strict: bool = MeshOptions.strict
+    size_range: tuple = MeshOptions.size_range
+    max_nonmanifold: float = MeshOptions.max_nonmanifold
+    cache: bool = MeshOptions.cache
 
     def __post_init__(self):
         super().__post_init__()
