@@ -36,14 +36,9 @@ def mesh_root(tmp_path_factory):
 
 
 def _config(mesh_root, **data):
-    from absl import flags
-    from ml_collections import config_flags
+    from _config_flags import parse_config
 
-    fv = flags.FlagValues()
-    argv = ["prog", f"--config={CONFIGS / 'default.py'}:runlocal"]
-    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
-    fv(argv)
-    c = fv.config
+    c = parse_config([f"--config={CONFIGS / 'default.py'}:runlocal"])
     c.data.roots.meshes = str(mesh_root)
     for key, value in data.items():
         setattr(c.data, key, value)

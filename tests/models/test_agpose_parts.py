@@ -8,8 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from absl import flags
-from ml_collections import config_flags
+from _config_flags import parse_config as parse
 
 from compose_jax.models import AgPoseConfig
 from compose_jax.models.agpose_augment import (
@@ -70,14 +69,6 @@ def test_agpose_rotation_6d_fixes_y_from_the_second_vector():
     assert not np.allclose(r, np.asarray(rotation_6d_to_matrix(d6)), atol=1e-3)
     with pytest.raises(ValueError, match="convention"):
         rotation_6d_to_matrix(d6, convention="xy")
-
-
-def parse(argv):
-    fv = flags.FlagValues()
-    argv = ["prog", *argv]
-    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
-    fv(argv)
-    return fv.config
 
 
 @pytest.mark.parametrize("name", ["default.py", "real275.py", "housecat6d.py"])

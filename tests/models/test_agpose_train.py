@@ -7,22 +7,13 @@ import pathlib
 
 import numpy as np
 import pytest
-from absl import flags
-from ml_collections import config_flags
+from _config_flags import parse_config as parse
 
 from compose_jax import models, train
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarning")
 TERMS = ("pose", "nocs", "cd", "diversity", "recon", "delta")
-
-
-def parse(argv):
-    fv = flags.FlagValues()
-    argv = ["prog", *argv]
-    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
-    fv(argv)
-    return fv.config
 
 
 @pytest.mark.slow

@@ -3,8 +3,7 @@
 import pathlib
 
 import pytest
-from absl import flags
-from ml_collections import config_flags
+from _config_flags import parse_config as parse
 
 from compose_jax.models import ABLATIONS
 from compose_jax.train.config import apply_variants, base_config, model_config
@@ -13,14 +12,6 @@ pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarni
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 FILES = ["default.py", "real275.py", "camera25.py", "housecat6d.py"]
-
-
-def parse(argv):
-    fv = flags.FlagValues()
-    argv = ["prog", *argv]  # the override flags are found in sys_argv (sys.argv by default)
-    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
-    fv(argv)
-    return fv.config
 
 
 @pytest.mark.parametrize("name", FILES)

@@ -7,8 +7,7 @@ import pathlib
 
 import numpy as np
 import pytest
-from absl import flags
-from ml_collections import config_flags
+from _config_flags import parse_config
 
 from compose_jax.data import BatchIterator, ProceduralDataset
 from compose_jax.data.mixture import MixedBatchIterator, split_batch
@@ -23,11 +22,7 @@ CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 
 
 def parse(spec, *overrides):
-    fv = flags.FlagValues()
-    argv = ["prog", f"--config={CONFIGS / spec}", *overrides]
-    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
-    fv(argv)
-    return fv.config
+    return parse_config([f"--config={CONFIGS / spec}", *overrides])
 
 
 def test_real275_trains_on_camera_and_real_at_3_to_1():

@@ -12,9 +12,8 @@ import time
 import jax
 import numpy as np
 import pytest
-from absl import flags
+from _config_flags import parse_config as parse
 from flax import nnx
-from ml_collections import config_flags
 
 from compose_jax import train
 
@@ -31,14 +30,6 @@ ARGS = [
     "--config.train.checkpoint_every=2",
     "--config.train.log_every=1",
 ]
-
-
-def parse(argv):
-    fv = flags.FlagValues()
-    argv = ["prog", *argv]
-    config_flags.DEFINE_config_file("config", None, "config", flag_values=fv, sys_argv=argv)
-    fv(argv)
-    return fv.config
 
 
 @pytest.fixture(scope="module")
