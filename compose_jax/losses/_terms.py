@@ -21,6 +21,14 @@ def _safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
+def canonical_rotation(rotation, category, symmetric_categories=SYMMETRIC_CATEGORIES):
+    """GT rotations with the yaw about y removed for the symmetric categories (the peers'
+    label canonicalisation; ComPose's NOCS targets and AG-Pose's loss both use it).
+    rotation (B, 3, 3), category (B,) int -> (B, 3, 3)."""
+    sym = jnp.isin(category, jnp.asarray(tuple(symmetric_categories), dtype=category.dtype))
+    return jnp.where(sym[:, None, None], remove_symmetric_yaw(rotation), rotation)
+
+
 def _check(name, x, ndim, last=None):
     if x.ndim != ndim or (last is not None and x.shape[-1] != last):
         want = f"rank {ndim}" + (f" ending in {last}" if last is not None else "")
@@ -109,8 +117,7 @@ def nocs_targets(
       (B, M, 3) float NOCS targets.
     """
     _check("p_kpt", p_kpt, 3, 3)
-    sym = jnp.isin(category, jnp.asarray(symmetric_categories, dtype=category.dtype))
-    r = jnp.where(sym[:, None, None], remove_symmetric_yaw(rotation), rotation)
+    r = canonical_rotation(rotation, category, symmetric_categories)
     rel = p_kpt - translation[:, None, :]
     return jnp.einsum("bij,bmi->bmj", r, rel, precision="highest") / scale[:, None, None]
 

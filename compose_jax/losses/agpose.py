@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from compose_jax.conventions import NOCS_SYMMETRIC_IDS
-from compose_jax.ops import chamfer_distance, knn_points, remove_symmetric_yaw
+from compose_jax.losses._terms import canonical_rotation
+from compose_jax.ops import chamfer_distance, knn_points
 from compose_jax.ops._validate import safe_norm, safe_sqrt
 
 _HI = jax.lax.Precision.HIGHEST
@@ -37,13 +38,6 @@ class AgPoseLossWeights(NamedTuple):
 
 
 AGPOSE_LOSS_WEIGHTS = AgPoseLossWeights()
-
-
-def canonical_rotation(rotation, category, symmetric_categories=NOCS_SYMMETRIC_IDS):
-    """GT rotations with the yaw about y removed for the symmetric categories (the peers'
-    label canonicalisation). rotation (B, 3, 3), category (B,) -> (B, 3, 3)."""
-    sym = jnp.isin(category, jnp.asarray(tuple(symmetric_categories), jnp.int32))
-    return jnp.where(sym[:, None, None], remove_symmetric_yaw(rotation), rotation)
 
 
 def pose_loss(rotation, translation, size, rotation_gt, translation_gt, size_gt):
