@@ -6,6 +6,7 @@
   bin/bench model --settings depth128 --breakdown   # + per-stage forward/backward profile
   bin/bench model --settings rgbd256 --dinov2-weights weights/dinov2-small --breakdown
   bin/bench model --settings rgbd256 --tiny --batch 2 --reps 1   # smoke run, seconds
+  bin/bench model --settings depth128,agpose_depth128,two_stage_depth128   # Fig. 2's systems
 
 For each setting it prints the median of ``--reps`` timed calls (after one warm-up/compile call) of
 the jitted eval forward and of the jitted train step (forward, losses, backward, Adam), instances/s,
@@ -51,6 +52,11 @@ SETTINGS = {
     "depth256": dict(use_rgb=False, feature_dim=256),
     "rgbd256": dict(use_rgb=True, feature_dim=256, image_encoder="dinov2"),
     "rgbd256_cnn": dict(use_rgb=True, feature_dim=256, image_encoder="small_cnn"),
+    # the comparison systems (docs/compare.md): AG-Pose depth-only (D = 128) and RGB-D (D = 256,
+    # the frozen DINOv2), and the two-stage completion-then-pose pipeline (depth-only, joint)
+    "agpose_depth128": dict(arch="agpose", use_rgb=False),
+    "agpose_rgbd256": dict(arch="agpose", use_rgb=True, image_encoder="dinov2"),
+    "two_stage_depth128": dict(arch="two_stage"),
 }
 
 
@@ -154,6 +160,7 @@ def make_batch(config, batch_size, seed=0):
         translation=t,
         scale=scale,
         size=scale[:, None] * jnp.full((b, 3), 0.577),
+        model_points=model,
         model_obs=obs,
     )
     if config.use_rgb:
@@ -164,24 +171,32 @@ def make_batch(config, batch_size, seed=0):
 
 
 def model_config(name, args):
-    """The ComPoseConfig of a setting (tiny widths with ``--tiny``)."""
+    """The network config of a setting (tiny widths with ``--tiny``)."""
     from compose_jax import models
+    from compose_jax.models.two_stage import TwoStageConfig
 
     kw = dict(SETTINGS[name])
+    arch = kw.pop("arch", "compose")
     if kw.get("image_encoder") == "dinov2":
         kw.update(dinov2_weights=args.dinov2_weights, dinov2_variant=args.dinov2_variant)
         if args.tiny:
             kw["image_size"] = 28
-    if args.tiny:
-        return models.tiny_config(**kw)
-    return models.ComPoseConfig(num_points=args.points, **kw)
+    n = {} if args.tiny else {"num_points": args.points}
+    if arch == "agpose":
+        return (models.agpose_tiny_config if args.tiny else models.AgPoseConfig)(**n, **kw)
+    if arch == "two_stage":  # P_com (64 x 16 = 1024 points at full widths) feeds AG-Pose
+        front = dict(relation_encoding=False, relation_consistency=False)
+        front = models.tiny_config(**front) if args.tiny else models.ComPoseConfig(**n, **front)
+        pose = models.agpose_tiny_config() if args.tiny else models.AgPoseConfig()
+        return TwoStageConfig(front, pose, mode="joint")
+    return (models.tiny_config if args.tiny else models.ComPoseConfig)(**n, **kw)
 
 
 def build_model(cfg):
     """The network of `cfg`; a DINOv2 without a weights file gets random weights (said so)."""
     from compose_jax import models
 
-    if not (cfg.use_rgb and cfg.image_encoder == "dinov2"):
+    if not (cfg.use_rgb and getattr(cfg, "image_encoder", "") == "dinov2"):
         return models.create_model(cfg, 0), ""
     if cfg.dinov2_weights:
         from compose_jax.models.dinov2_encoder import cached_weights_sha256
@@ -212,8 +227,7 @@ def bench_setting(name, args):
     from flax import nnx
 
     from compose_jax import models
-    from compose_jax.losses import compose_loss
-    from compose_jax.train.objective import loss_kwargs
+    from compose_jax.train.objective import loss_kwargs, objective
 
     cfg = model_config(name, args)
     model, weights = build_model(cfg)
@@ -221,7 +235,7 @@ def bench_setting(name, args):
     # never in the optimiser state, never returned
     graphdef, params, frozen, rest = nnx.split(model, nnx.Param, models.FrozenParam, ...)
     batch = make_batch(cfg, args.batch)
-    kw = loss_kwargs(cfg)
+    kw = loss_kwargs(cfg)  # the network's own objective (train.objective), as bin/train uses it
     tx = optax.adam(1e-3)
     opt = tx.init(params)
 
@@ -234,8 +248,8 @@ def bench_setting(name, args):
         return models.apply(merged(params, frozen, rest, False), batch)
 
     def loss(params, frozen, rest, batch):
-        m = merged(params, frozen, rest, True)
-        total, _ = compose_loss(models.apply(m, batch), batch, **kw)
+        m = merged(params, frozen, rest, True)  # AG-Pose draws its augmentation from the key
+        total, _ = objective(models.apply(m, batch, key=jax.random.key(0)), batch, kw)
         return total.mean(), nnx.split(m, nnx.Param, models.FrozenParam, ...)[3]
 
     def train_step(params, frozen, rest, opt, batch):
