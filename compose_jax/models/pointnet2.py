@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from compose_jax.models._matmul import linear, matmul
+from compose_jax.models.config import FP_MLPS, SA_CENTERS, SA_MLPS, SA_NSAMPLES, SA_RADII
 from compose_jax.ops import (
     ball_query,
     gather_points,
@@ -277,16 +278,11 @@ class PointNet2MSG(nnx.Module):
     def __init__(
         self,
         *,
-        centers: Sequence[int] = (512, 256, 128, 64),
-        radii: Sequence[Sequence[float]] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16)),
-        nsamples: Sequence[int] = (16, 32),
-        sa_mlps: Sequence[Sequence[int]] = (
-            (16, 16, 32),
-            (32, 32, 64),
-            (64, 64, 128),
-            (128, 128, 256),
-        ),
-        fp_mlps: Sequence[Sequence[int]] = ((512, 512), (256, 256), (256, 256), (128, 128)),
+        centers: Sequence[int] = SA_CENTERS,
+        radii: Sequence[Sequence[float]] = SA_RADII,
+        nsamples: Sequence[int] = SA_NSAMPLES,
+        sa_mlps: Sequence[Sequence[int]] = SA_MLPS,
+        fp_mlps: Sequence[Sequence[int]] = FP_MLPS,
         bn_momentum: float = 0.9,
         skip_small_norm: bool = False,
         rngs: nnx.Rngs,
