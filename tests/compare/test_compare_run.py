@@ -1,0 +1,76 @@
+"""bin/compare's loop end to end at a tiny budget: every system trained by train_and_evaluate,
+evaluated plain and with OccAug, timed, compare.md written; finished rows are not re-run."""
+
+import json
+import os
+
+import pytest
+
+from compose_jax import compare
+from compose_jax.compare import runner
+from compose_jax.train.config import apply_variants, base_config
+
+BUDGET = dict(steps=2, batch_size=2, seed=0, num_frames=2, speed_batch=2)
+
+
+def _base():
+    c = apply_variants(base_config(), "depth,runlocal")
+    c.data.val_frames, c.train.eval_every, c.train.plot_every = 1, 0, 0
+    c.train.progress, c.num_devices = False, 1
+    return c
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("compare"))
+    rows = compare.run_comparison(out, _base(), progress=False, **BUDGET)
+    return out, rows
+
+
+def test_every_system_is_trained_scored_and_timed(first_run):
+    out, rows = first_run
+    assert list(rows) == list(compare.SYSTEMS)
+    for name, row in rows.items():
+        assert row["budget"]["steps"] == 2 and row["step"] == 2, name
+        assert set(compare.report.FIG2_COLUMNS) <= set(row["plain"]), name
+        assert set(row["occaug"]) == set(row["plain"]), name
+        assert set(row["speed"]["instances_per_s"]) == {"1", "2"}, name
+        assert all(v > 0 for v in row["speed"]["instances_per_s"].values()), name
+        with open(os.path.join(out, "rows", f"{name}.json")) as f:
+            assert json.load(f) == row
+    # the separate system trained its frozen stage 1 first and fed it to AG-Pose
+    stages = [s["stage"] for s in rows["two_stage_separate"]["training"]]
+    assert stages == ["two_stage_stage1", "two_stage_separate"]
+    assert os.path.isfile(os.path.join(out, "two_stage_stage1", runner.STAGE1_WEIGHTS))
+    with open(os.path.join(out, "oracle", "config.json")) as f:
+        assert json.load(f)["data"]["input_cloud"] == "complete"
+    text = open(os.path.join(out, "compare.md")).read()
+    assert "## Fig. 2" in text and "## Tab. 4" in text
+    assert text.count("holds here") + text.count("does not hold here") == 7
+    assert os.path.getsize(os.path.join(out, "compare_fig2.png")) > 5000
+
+
+def test_finished_rows_are_not_rerun(first_run, tmp_path, monkeypatch):
+    out, rows = first_run
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished system was trained again")
+
+    monkeypatch.setattr(runner, "run_system", refuse)
+    assert compare.run_comparison(out, _base(), progress=False, **BUDGET) == rows
+    # a fresh folder continues from committed rows of the same budget
+    fresh = str(tmp_path / "fresh")
+    again = compare.run_comparison(fresh, _base(), progress=False, results_from=out, **BUDGET)
+    assert again == rows and os.path.isfile(os.path.join(fresh, "compare.md"))
+    # another budget is not taken from them
+    with pytest.raises(AssertionError, match="trained again"):
+        compare.run_comparison(fresh, _base(), progress=False, results_from=out,
+                               systems=("compose",), **(BUDGET | {"steps": 3}))  # fmt: skip
+
+
+def test_unknown_system_and_rgbd_base_are_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown"):
+        compare.run_comparison(str(tmp_path), _base(), systems=("posenet",), **BUDGET)
+    rgbd = apply_variants(base_config(), "rgbd,runlocal")
+    with pytest.raises(ValueError, match="depth-only"):
+        compare.run_comparison(str(tmp_path), rgbd, **BUDGET)
