@@ -11,6 +11,12 @@ from compose_jax.compare import runner
 from compose_jax.train.config import apply_variants, base_config
 
 BUDGET = dict(steps=2, batch_size=2, seed=0, num_frames=2, speed_batch=2)
+# The two systems whose runs hold every moving part: AG-Pose on the complete-input oracle's data
+# and the separate cascade (stage 1 = ComPose's completion alone, exported, then frozen in front
+# of AG-Pose). ComPose and the joint cascade train through the same train_and_evaluate (their
+# configs: test_compare_configs; their training: tests/train, tests/models/test_two_stage.py);
+# all five at once cost ~8 min of compilation on 2 cores, over the suite's budget.
+SYSTEMS = ("oracle", "two_stage_separate")
 
 
 def _base():
@@ -23,13 +29,13 @@ def _base():
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("compare"))
-    rows = compare.run_comparison(out, _base(), progress=False, **BUDGET)
+    rows = compare.run_comparison(out, _base(), progress=False, systems=SYSTEMS, **BUDGET)
     return out, rows
 
 
 def test_every_system_is_trained_scored_and_timed(first_run):
     out, rows = first_run
-    assert list(rows) == list(compare.SYSTEMS)
+    assert list(rows) == list(SYSTEMS)
     for name, row in rows.items():
         assert row["budget"]["steps"] == 2 and row["step"] == 2, name
         assert set(compare.report.FIG2_COLUMNS) <= set(row["plain"]), name
@@ -46,7 +52,9 @@ def test_every_system_is_trained_scored_and_timed(first_run):
         assert json.load(f)["data"]["input_cloud"] == "complete"
     text = open(os.path.join(out, "compare.md")).read()
     assert "## Fig. 2" in text and "## Tab. 4" in text
-    assert text.count("holds here") + text.count("does not hold here") == 7
+    # seven claim sentences; those that need an unmeasured system say so instead of a verdict
+    verdicts = text.count("holds here") + text.count("does not hold here")
+    assert verdicts + text.count("not measured") == 7 and text.count("not measured") >= 1
     assert os.path.getsize(os.path.join(out, "compare_fig2.png")) > 5000
 
 
@@ -57,15 +65,17 @@ def test_finished_rows_are_not_rerun(first_run, tmp_path, monkeypatch):
         raise AssertionError("a finished system was trained again")
 
     monkeypatch.setattr(runner, "run_system", refuse)
-    assert compare.run_comparison(out, _base(), progress=False, **BUDGET) == rows
+    assert compare.run_comparison(out, _base(), progress=False, systems=SYSTEMS, **BUDGET) == rows
     # a fresh folder continues from committed rows of the same budget
     fresh = str(tmp_path / "fresh")
-    again = compare.run_comparison(fresh, _base(), progress=False, results_from=out, **BUDGET)
+    again = compare.run_comparison(
+        fresh, _base(), progress=False, results_from=out, systems=SYSTEMS, **BUDGET
+    )
     assert again == rows and os.path.isfile(os.path.join(fresh, "compare.md"))
     # another budget is not taken from them
     with pytest.raises(AssertionError, match="trained again"):
         compare.run_comparison(fresh, _base(), progress=False, results_from=out,
-                               systems=("compose",), **(BUDGET | {"steps": 3}))  # fmt: skip
+                               systems=("oracle",), **(BUDGET | {"steps": 3}))  # fmt: skip
 
 
 def test_unknown_system_and_rgbd_base_are_errors(tmp_path):
