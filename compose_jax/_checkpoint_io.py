@@ -26,6 +26,7 @@ __all__ = [
     "CheckpointWriteError",
     "CorruptCheckpointError",
     "OrbaxErrorCapture",
+    "quiet_closed_loop_errors",
     "stored_config",
     "verify_items",
     "write_failure",
@@ -86,6 +87,57 @@ class OrbaxErrorCapture(logging.Filter):
 
     def remove(self) -> None:
         logging.getLogger("absl").removeFilter(self)
+
+
+def _closed_loop_error(exc_type, exc, tb) -> bool:
+    """True for asyncio's `RuntimeError('Event loop is closed')` raised inside asyncio itself."""
+    if exc_type is not RuntimeError or str(exc) != "Event loop is closed" or tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb.tb_frame.f_code.co_filename.endswith(os.path.join("asyncio", "base_events.py"))
+
+
+def quiet_closed_loop_errors() -> None:
+    """Keep asyncio's "Event loop is closed" tracebacks of a failed save off stderr.
+
+    After a save fails (a full disk), TensorStore's write callbacks of the failed step can still
+    fire into the asyncio loop Orbax has already closed; each prints a 6-line
+    `RuntimeError: Event loop is closed` traceback through the interpreter's hooks, not through
+    logging (seen: 7 of them after the one-line error, timing-dependent). This wraps
+    `sys.excepthook`, `sys.unraisablehook` and `threading.excepthook` (once per process) to drop
+    exactly that error raised inside asyncio (`_closed_loop_error`); every other exception
+    reaches the hook that was installed before.
+    """
+    import sys
+    import threading
+
+    if getattr(sys.excepthook, "_compose_jax_quiet", False):
+        return
+    prev_except, prev_unraisable, prev_thread = (
+        sys.excepthook,
+        sys.unraisablehook,
+        threading.excepthook,
+    )
+
+    def excepthook(exc_type, exc, tb):
+        if not _closed_loop_error(exc_type, exc, tb):
+            prev_except(exc_type, exc, tb)
+
+    def unraisablehook(u):
+        if not _closed_loop_error(u.exc_type, u.exc_value, u.exc_traceback):
+            prev_unraisable(u)
+
+    def thread_excepthook(a):
+        if not _closed_loop_error(a.exc_type, a.exc_value, a.exc_traceback):
+            prev_thread(a)
+
+    excepthook._compose_jax_quiet = True
+    sys.excepthook, sys.unraisablehook, threading.excepthook = (
+        excepthook,
+        unraisablehook,
+        thread_excepthook,
+    )
 
 
 def write_failure(

@@ -39,6 +39,7 @@ from compose_jax._checkpoint_io import (
     CorruptCheckpointError,
     OrbaxErrorCapture,
     _one_line,
+    quiet_closed_loop_errors,
     stored_config,
     verify_items,
     write_failure,
@@ -115,6 +116,7 @@ class Checkpointer:
         self.restored_step: int | None = None
         self._pending: int | None = None  # the step of the save in flight
         self._capture = OrbaxErrorCapture().install()
+        quiet_closed_loop_errors()
 
     def latest_step(self) -> int | None:
         """The newest fully committed step on disk, or None."""

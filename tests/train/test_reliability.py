@@ -225,3 +225,32 @@ def test_first_step_row_never_shares_its_split_and_step_with_a_logging_row(tmp_p
     assert [(r["split"], r["step"]) for r in startup] == [("startup", 1), ("startup", 7)]
     train_steps = [r["step"] for r in rows(wd) if r["split"] == "train"]
     assert train_steps == list(range(1, 13))
+
+
+_CLOSED_LOOP_CHILD = """
+import asyncio, sys, threading
+from compose_jax._checkpoint_io import quiet_closed_loop_errors
+quiet_closed_loop_errors(); quiet_closed_loop_errors()  # once per process, however often called
+loop = asyncio.new_event_loop(); loop.close()
+def closed():  # what a failed save's late TensorStore callback does: asyncio raises inside itself
+    loop.call_soon_threadsafe(print)
+def other():  # the same text raised by other code is a real error and must still be printed
+    raise RuntimeError("Event loop is closed")
+for target in (closed, other):
+    t = threading.Thread(target=target); t.start(); t.join()
+try:
+    closed()
+except RuntimeError:
+    sys.excepthook(*sys.exc_info())
+print("done")
+"""
+
+
+def test_closed_event_loop_tracebacks_of_a_failed_save_stay_off_stderr():
+    # a full-disk save printed seven of these 6-line tracebacks after its one-line error (CI,
+    # timing-dependent); only asyncio's own "Event loop is closed" is dropped
+    out = subprocess.run([sys.executable, "-c", _CLOSED_LOOP_CHILD], capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0 and out.stdout.strip() == "done", out.stderr
+    assert out.stderr.count("Traceback") == 1 and "in other" in out.stderr, out.stderr
+    assert "base_events.py" not in out.stderr, out.stderr
