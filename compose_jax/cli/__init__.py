@@ -6,6 +6,7 @@
   compose-overfit       `compose_jax.cli.overfit`       the rotation fit on fixed instances
   compose-make-dataset  `compose_jax.cli.make_dataset`  render procedural shards / NOCS layouts
   compose-export        `compose_jax.cli.export`        a checkpoint as model.safetensors + config.json
+  compose-compare       `compose_jax.cli.compare`       the Fig. 2 / Tab. 4 comparison systems
 
 `bin/ablate` and `bin/bench` stay scripts of the checkout (they drive `configs/` and
 `benchmarks/`).
