@@ -114,7 +114,15 @@ def _chain(rows, names, value, what, unit, fmt=_fmt) -> Claim:
     label = " > ".join(LABELS[n] for n in names)
     missing = [n for n in names if n not in rows]
     if missing:
-        return Claim(what, None, f"{what} ({label}): not measured (no row for {missing}).")
+        text = f"{what} ({label}): not measured (no row for {missing})"
+        have = [n for n in names if n in rows]
+        if len(have) >= 2:  # what the measured part of the chain says, without a verdict
+            vals = [value(rows[n]) for n in have]
+            order = " > ".join(LABELS[n] for n in have)
+            part = "holds" if all(a > b for a, b in zip(vals, vals[1:])) else "does not hold"
+            nums = ", ".join(f"{LABELS[n]} {fmt(v)}{unit}" for n, v in zip(have, vals))
+            text += f"; of the measured rows, {order} {part} ({nums})"
+        return Claim(what, None, text + ".")
     vals = [value(rows[n]) for n in names]
     holds = all(a > b for a, b in zip(vals, vals[1:]))
     nums = ", ".join(f"{LABELS[n]} {fmt(v)}{unit}" for n, v in zip(names, vals))

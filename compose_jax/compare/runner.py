@@ -210,7 +210,8 @@ def run_comparison(
       results_from: a folder with ``rows/*.json`` of finished systems (same budget) to reuse.
 
     Returns:
-      {system: row} of the systems measured (this run or earlier).
+      {system: row} of the systems measured (this run or earlier): those of ``systems`` first,
+      then every other system with a finished row at the same budget, which the report holds too.
     """
     unknown = [s for s in systems if s not in SYSTEMS]
     if unknown:
@@ -222,16 +223,24 @@ def run_comparison(
               "num_frames": int(num_frames), "occlusion": float(occlusion),
               "speed_batch": int(speed_batch), "data": stream_id(base)}  # fmt: skip
     os.makedirs(os.path.join(out_dir, ROWS), exist_ok=True)
-    rows = {}
-    for system in systems:
+    def finished(system):
         path = os.path.join(out_dir, ROWS, f"{system}.json")
         if results_from and _read_row(path, budget) is None:
             src = os.path.join(results_from, ROWS, f"{system}.json")
             if _read_row(src, budget) is not None:
                 shutil.copyfile(src, path)
-        row = _read_row(path, budget)
+        return _read_row(path, budget)
+
+    rows = {}
+    for system in systems:
+        row = finished(system)
         rows[system] = row if row is not None else run_system(
             system, base, out_dir, budget, progress=progress
         )  # fmt: skip
-    write_report(rows, out_dir)
+    # the report holds every system finished at this budget, not only those run now: one
+    # system per session (`--systems agpose --results_from ...`) still gives the whole table
+    for system in SYSTEMS:
+        if system not in rows and (row := finished(system)) is not None:
+            rows[system] = row
+    write_report({s: rows[s] for s in SYSTEMS if s in rows}, out_dir)
     return rows

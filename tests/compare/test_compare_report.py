@@ -67,6 +67,14 @@ def test_missing_rows_are_not_measured(paper_like):
     claims = _by_name(check_claims(rows))
     assert claims["oracle upper bound"].holds is None
     assert claims["10°2cm accuracy"].holds is None
+    # the measured part of the chain is reported, still without a verdict on the claim
+    assert "of the measured rows, ComPose > Two-stage, joint holds" in (
+        claims["10°2cm accuracy"].sentence
+    ), claims["10°2cm accuracy"].sentence
+    wrong = copy.deepcopy(rows)
+    wrong["compose"]["plain"]["10°2cm"] = 1.0
+    sentence = _by_name(check_claims(wrong))["10°2cm accuracy"].sentence
+    assert "ComPose > Two-stage, joint does not hold (ComPose 1.0" in sentence, sentence
     assert "not measured" in claims["OccAug drop 10°5cm"].sentence
 
 

@@ -72,6 +72,14 @@ def test_finished_rows_are_not_rerun(first_run, tmp_path, monkeypatch):
         fresh, _base(), progress=False, results_from=out, systems=SYSTEMS, **BUDGET
     )
     assert again == rows and os.path.isfile(os.path.join(fresh, "compare.md"))
+    # one system at a time: the report still holds every finished row of the budget
+    one = compare.run_comparison(
+        str(tmp_path / "one"), _base(), progress=False, results_from=out, systems=("oracle",),
+        **BUDGET,
+    )
+    assert list(one) == ["oracle", "two_stage_separate"] and one == rows
+    text = open(os.path.join(tmp_path / "one", "compare.md")).read()
+    assert "| AG-Pose + GT complete cloud (oracle) |" in text and "| Two-stage, separate |" in text
     # another budget is not taken from them
     with pytest.raises(AssertionError, match="trained again"):
         compare.run_comparison(fresh, _base(), progress=False, results_from=out,
