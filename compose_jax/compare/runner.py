@@ -223,6 +223,7 @@ def run_comparison(
               "num_frames": int(num_frames), "occlusion": float(occlusion),
               "speed_batch": int(speed_batch), "data": stream_id(base)}  # fmt: skip
     os.makedirs(os.path.join(out_dir, ROWS), exist_ok=True)
+
     def finished(system):
         path = os.path.join(out_dir, ROWS, f"{system}.json")
         if results_from and _read_row(path, budget) is None:

@@ -74,7 +74,11 @@ def test_finished_rows_are_not_rerun(first_run, tmp_path, monkeypatch):
     assert again == rows and os.path.isfile(os.path.join(fresh, "compare.md"))
     # one system at a time: the report still holds every finished row of the budget
     one = compare.run_comparison(
-        str(tmp_path / "one"), _base(), progress=False, results_from=out, systems=("oracle",),
+        str(tmp_path / "one"),
+        _base(),
+        progress=False,
+        results_from=out,
+        systems=("oracle",),
         **BUDGET,
     )
     assert list(one) == ["oracle", "two_stage_separate"] and one == rows
@@ -84,6 +88,7 @@ def test_finished_rows_are_not_rerun(first_run, tmp_path, monkeypatch):
     with pytest.raises(AssertionError, match="trained again"):
         compare.run_comparison(fresh, _base(), progress=False, results_from=out,
                                systems=("oracle",), **(BUDGET | {"steps": 3}))  # fmt: skip
+
     # nor rows trained on another stream (the clutter stream here), at the same steps and batch
     def at_budget(c):
         return runner.with_budget(c, steps=BUDGET["steps"], batch_size=BUDGET["batch_size"],
