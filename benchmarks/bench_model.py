@@ -115,15 +115,22 @@ def _load():
         return "n/a"
 
 
-def _median_time(fn, reps):
+def _median_time(fn, reps, kernel=None):
+    """Median wall time of ``reps`` calls after a warm-up call; with a dict ``kernel``, also the
+    mean minor page faults and system (kernel) CPU seconds per timed call, from getrusage."""
     import jax
 
     jax.block_until_ready(fn())  # warm-up (compile)
     times = []
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     for _ in range(reps):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    if kernel is not None:
+        kernel["faults"] = (r1.ru_minflt - r0.ru_minflt) / reps
+        kernel["sys_s"] = (r1.ru_stime - r0.ru_stime) / reps
     return statistics.median(times)
 
 
@@ -283,7 +290,9 @@ def bench_setting(name, args):
         cost = cost[0] if isinstance(cost, list | tuple) else cost
         row[f"{label}_flops"] = float(cost.get("flops", float("nan")))
         row[f"{label}_args_b"], row[f"{label}_temp_b"] = _memory(compiled)
-        row[f"{label}_s"] = _median_time(lambda c=compiled, a=fargs: c(*a), args.reps)
+        kernel = {}
+        row[f"{label}_s"] = _median_time(lambda c=compiled, a=fargs: c(*a), args.reps, kernel)
+        row[f"{label}_faults"], row[f"{label}_sys_s"] = kernel["faults"], kernel["sys_s"]
         row[f"{label}_load"] = _load()
         if label == "dinov2":
             continue
@@ -312,12 +321,16 @@ def main(argv=None):
     bad = [s for s in names if s not in SETTINGS]
     if bad:
         raise ValueError(f"--settings must be from {sorted(SETTINGS)}, got {bad}")
+    from compose_jax._heap import keep_freed_memory
+
+    heap = keep_freed_memory()  # as the command-line tools do (COMPOSE_JAX_KEEP_HEAP=1: on)
     dev = jax.devices()[0]
     size = args.matmul_size or (2048 if dev.platform == "cpu" else 8192)
     print(
         f"device: {dev.device_kind} ({dev.platform}, {jax.device_count()} devices), "
         f"{os.cpu_count()} CPUs, python {platform.python_version()}, jax {jax.__version__}, "
-        f"flax {flax.__version__}, optax {optax.__version__}"
+        f"flax {flax.__version__}, optax {optax.__version__}; freed memory kept in the heap: "
+        f"{'yes' if heap else 'no'} (COMPOSE_JAX_KEEP_HEAP)"
     )
     peak = matmul_peak_gflops(size)
     print(f"float32 matmul {size}^2: {peak:.0f} GFLOP/s (load {_load()})")
@@ -331,10 +344,10 @@ def main(argv=None):
     )
     head = (
         "| setting | params | step | time (s) | inst/s | GFLOP/inst | GFLOP/s | of peak "
-        "| compile (s) | load | args (MB) | temp (MB) |"
+        "| compile (s) | load | args (MB) | temp (MB) | faults/call | sys s/call |"
     )
     print(head)
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         row = bench_setting(name, args)
         n_params = f"{row['params'] / 1e6:.2f} M"
@@ -349,7 +362,8 @@ def main(argv=None):
                 f"| {name} | {n_params} | {label} | {t:.3f} | "
                 f"{args.batch / t:.1f} | {flops / args.batch / 1e9:.2f} | {rate:.0f} | "
                 f"{rate / peak:.1%} | {row[f'{label}_compile_s']:.1f} | {row[f'{label}_load']} | "
-                f"{row[f'{label}_args_b'] / 2**20:.0f} | {row[f'{label}_temp_b'] / 2**20:.0f} |",
+                f"{row[f'{label}_args_b'] / 2**20:.0f} | {row[f'{label}_temp_b'] / 2**20:.0f} | "
+                f"{row[f'{label}_faults'] / 1e3:.0f} k | {row[f'{label}_sys_s']:.2f} |",
                 flush=True,
             )
         if "dinov2_s" in row:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["COMPILE_CACHE", "use_compile_cache"]
+__all__ = ["COMPILE_CACHE", "prepare_process", "use_compile_cache"]
 
 # compiled networks are reused across runs and commands (resume, evaluate, predict)
 COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "compose_jax_jit")
@@ -38,3 +38,14 @@ def use_compile_cache() -> str:
     drop_broken_cache_entries(folder)
     jax.config.update("jax_compilation_cache_dir", folder)
     return folder
+
+
+def prepare_process() -> str:
+    """What every command does before its first JAX computation: with `COMPOSE_JAX_KEEP_HEAP=1`,
+    keep freed memory in the heap (`compose_jax._heap.keep_freed_memory`: no page faults on each
+    step's temporaries; opt-in), and use the persistent compilation cache (`use_compile_cache`);
+    returns the cache folder."""
+    from compose_jax._heap import keep_freed_memory
+
+    keep_freed_memory()
+    return use_compile_cache()

@@ -20,7 +20,7 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-from compose_jax.cli import use_compile_cache
+from compose_jax.cli import prepare_process
 
 
 @functools.cache
@@ -53,7 +53,7 @@ def main(argv):
     logging.getLogger("compose_jax").setLevel(logging.INFO)
     from compose_jax.compare import run_comparison
 
-    use_compile_cache()
+    prepare_process()
     if min(_STEPS.value, _BATCH.value, _FRAMES.value, _SPEED_B.value) < 1:
         raise app.UsageError("--steps, --batch_size, --num_frames and --speed_batch must be >= 1")
     try:

@@ -19,7 +19,7 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-from compose_jax.cli import use_compile_cache
+from compose_jax.cli import prepare_process
 
 
 @functools.cache
@@ -90,7 +90,7 @@ def main(argv):
 
         from compose_jax.inference.evaluate import evaluate_checkpoint
 
-        use_compile_cache()
+        prepare_process()
 
         print(f"jax {jax.__version__}, devices: {jax.devices()}", file=sys.stderr)
         summary = evaluate_checkpoint(

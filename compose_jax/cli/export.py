@@ -17,7 +17,7 @@ import sys
 
 from absl import app, flags
 
-from compose_jax.cli import use_compile_cache
+from compose_jax.cli import prepare_process
 
 
 @functools.cache
@@ -49,7 +49,7 @@ def main(argv):
     from compose_jax.evaluators.scoring import one_line
     from compose_jax.inference.export import export_run
 
-    use_compile_cache()  # the network is built (and its checkpoint restored) as for evaluation
+    prepare_process()  # the network is built (and its checkpoint restored) as for evaluation
 
     try:
         config = export_run(_WORKDIR.value, _OUT.value, step=_STEP.value, dtype=_DTYPE.value,

@@ -17,7 +17,7 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-from compose_jax.cli import use_compile_cache
+from compose_jax.cli import prepare_process
 
 
 @functools.cache
@@ -43,7 +43,7 @@ def main(argv):
     from compose_jax import diagnose
     from compose_jax.data._constants import CATEGORIES
 
-    use_compile_cache()
+    prepare_process()
     names = [c.strip() for c in _CATS.value.split(",") if c.strip()]
     unknown = [c for c in names if c not in CATEGORIES]
     if unknown:

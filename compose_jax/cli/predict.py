@@ -21,7 +21,7 @@ import sys
 
 from absl import app, flags
 
-from compose_jax.cli import use_compile_cache
+from compose_jax.cli import prepare_process
 
 
 @functools.cache
@@ -61,7 +61,7 @@ def main(argv):
     from compose_jax.evaluators.scoring import one_line
     from compose_jax.inference.predict import non_finite_fields, predict
 
-    use_compile_cache()
+    prepare_process()
 
     try:
         result = predict(_WORKDIR.value, _CATEGORY.value, step=_STEP.value,

@@ -18,7 +18,7 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-from compose_jax.cli import use_compile_cache
+from compose_jax.cli import prepare_process
 
 
 @functools.cache
@@ -90,7 +90,7 @@ def main(argv):
     logging.getLogger("absl").setLevel(logging.WARNING)
     from compose_jax import train
 
-    use_compile_cache()
+    prepare_process()
 
     try:  # everything that needs no device, before the backend starts or a file is written
         train.check_run(_CONFIG.value, _WORKDIR.value)
