@@ -82,8 +82,10 @@ def instance_errors(pred_rt: np.ndarray, pred_scale_unit: np.ndarray, gt_rt: np.
     size error compares the metric box diagonals ``s · ‖unit scale‖``.
 
     Args:
-      pred_rt, gt_rt: (4, 4) similarity transforms ``[s R | t]``.
-      pred_scale_unit, gt_scale_unit: (3,) box extents in the unit frame (the pickles' scales).
+      pred_rt: (4, 4) predicted similarity transform ``[s R | t]``.
+      pred_scale_unit: (3,) predicted box extents in the unit frame (the pickles' scales).
+      gt_rt: (4, 4) GT similarity transform.
+      gt_scale_unit: (3,) GT box extents in the unit frame.
       symmetric: the GT counts as y-symmetric.
     """
     pred = np.asarray(pred_rt, np.float64)[None]
