@@ -48,11 +48,10 @@ def _glibc_mallopt():
         return None
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        gnu_get_libc_version = libc.gnu_get_libc_version  # only glibc has it (musl does not)
+        libc.gnu_get_libc_version  # noqa: B018  (only glibc has it; musl does not)
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return None
-    gnu_get_libc_version.restype = ctypes.c_char_p
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     return mallopt

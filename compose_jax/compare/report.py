@@ -112,21 +112,18 @@ def drops(row: Mapping[str, Any]) -> dict[str, float]:
 def _chain(rows, names, value, what, unit, fmt=_fmt) -> Claim:
     """Claim that value(row) strictly decreases along ``names``."""
     label = " > ".join(LABELS[n] for n in names)
-    missing = [n for n in names if n not in rows]
-    if missing:
-        text = f"{what} ({label}): not measured (no row for {missing})"
-        have = [n for n in names if n in rows]
-        if len(have) >= 2:  # what the measured part of the chain says, without a verdict
-            vals = [value(rows[n]) for n in have]
-            order = " > ".join(LABELS[n] for n in have)
-            part = "holds" if all(a > b for a, b in zip(vals, vals[1:])) else "does not hold"
-            nums = ", ".join(f"{LABELS[n]} {fmt(v)}{unit}" for n, v in zip(have, vals))
-            text += f"; of the measured rows, {order} {part} ({nums})"
-        return Claim(what, None, text + ".")
-    vals = [value(rows[n]) for n in names]
+    have = [n for n in names if n in rows]
+    vals = [value(rows[n]) for n in have]
     holds = all(a > b for a, b in zip(vals, vals[1:]))
-    nums = ", ".join(f"{LABELS[n]} {fmt(v)}{unit}" for n, v in zip(names, vals))
+    nums = ", ".join(f"{LABELS[n]} {fmt(v)}{unit}" for n, v in zip(have, vals))
     verdict = "holds" if holds else "does not hold"
+    if len(have) < len(names):  # no verdict on the claim; what its measured part says
+        missing = [n for n in names if n not in rows]
+        text = f"{what} ({label}): not measured (no row for {missing})"
+        if len(have) >= 2:
+            order = " > ".join(LABELS[n] for n in have)
+            text += f"; of the measured rows, {order} {verdict} ({nums})"
+        return Claim(what, None, text + ".")
     return Claim(what, holds, f"{what} ({label}): {verdict} here ({nums}).")
 
 
