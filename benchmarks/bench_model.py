@@ -32,7 +32,9 @@ level, the encoder's position embedding, attention and FFN, the completion modul
 keypoints + selection, decoder, heads), the relation encoding (local, global), the NOCS head,
 Umeyama, the size read-out, each loss term and the optimizer update, forward and backward apart;
 with DINOv2 its row is ``image_branch/dinov2`` (the ViT, ``jax.named_scope("dinov2")``) and
-``image_branch`` the rest of the branch (1x1 conv, gather).
+``image_branch`` the rest of the branch (1x1 conv, gather). AG-Pose's rows are its modules
+(``iakd``, ``gafa``, ``reconstructor``, ``nocs``, ``estimator``) and ``loss``; the two-stage
+pipeline's leftovers outside those are ``completion_stage`` / ``pose_stage``.
 """
 
 from __future__ import annotations
@@ -104,6 +106,15 @@ STAGES = (
     "loss/score",
     "loss/corr",
     "loss/geo",
+    "loss",  # every other loss term (AG-Pose's, the two-stage pipeline's)
+    # AG-Pose (models/agpose.py) and the two-stage pipeline (models/two_stage.py)
+    "iakd",
+    "gafa",
+    "reconstructor",
+    "nocs",
+    "estimator",
+    "completion_stage",
+    "pose_stage",
     "optimizer",
 )
 

@@ -131,13 +131,14 @@ def agpose_loss(
                 pts, batch["model_points"], rot, t_gt, s_gt, threshold=outlier_threshold
             )
         mask = jnp.asarray(mask).astype(bool)
-    terms = {
-        "pose": pose_loss(output.rotation, output.translation, output.size, rot, t_gt, s_gt),
-        "nocs": nocs_loss(output.keypoint_nocs, kpt, rot, t_gt, s_gt),
-        "cd": keypoint_to_points_loss(kpt, pts),
-        "diversity": diversity_loss(kpt, threshold=diversity_threshold),
-        "recon": reconstruction_loss(pts, output.reconstruction, mask=mask),
-        "delta": jnp.mean(safe_norm(output.recon_delta), axis=-1),
-    }
+    with jax.named_scope("loss"):  # a row of `bin/bench model --breakdown`
+        terms = {
+            "pose": pose_loss(output.rotation, output.translation, output.size, rot, t_gt, s_gt),
+            "nocs": nocs_loss(output.keypoint_nocs, kpt, rot, t_gt, s_gt),
+            "cd": keypoint_to_points_loss(kpt, pts),
+            "diversity": diversity_loss(kpt, threshold=diversity_threshold),
+            "recon": reconstruction_loss(pts, output.reconstruction, mask=mask),
+            "delta": jnp.mean(safe_norm(output.recon_delta), axis=-1),
+        }
     terms = {k: getattr(weights, k) * v for k, v in terms.items()}
     return sum(terms.values()), terms
