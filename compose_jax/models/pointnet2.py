@@ -148,13 +148,12 @@ def _bn_relu(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
 
 
 def _bn_relu_max(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
-    """max over axis 2 of relu(norm(z)) for (B, M, K, C) z. In training mode through
-    ``batch_norm_relu_max`` (the normalisation after the max) with nnx.BatchNorm's running
-    update. In eval mode (and with the two-pass variance) the unfused composition: the same
-    function, but XLA may compile the affine map with another rounding (an FMA) in the two
-    programs, and inference outputs stay bitwise those recorded with the unfused network (the
-    shipped model's tables, AG-Pose's equality with the public code at 1e-4)."""
+    """max over axis 2 of relu(norm(z)) for (B, M, K, C) z, the normalisation after the max;
+    in training mode through ``batch_norm_relu_max`` with nnx.BatchNorm's running update."""
     if norm.use_running_average or not norm.use_fast_variance:
+        if norm.use_running_average:  # a per-channel affine map: its sign picks max or min
+            pick, _ = _select_extreme(z, norm.scale[...])
+            return jax.nn.relu(norm(pick))
         return _max_over_neighbors(jax.nn.relu(norm(z.reshape(-1, z.shape[-1])).reshape(z.shape)))
     y, mean, var = batch_norm_relu_max(z, norm.scale[...], norm.bias[...], norm.epsilon)
     m = norm.momentum
@@ -218,11 +217,10 @@ class SharedMLP(nnx.Module):
         return x.reshape(*lead, x.shape[-1])
 
     def pooled_after_first_product(self, z: jax.Array) -> jax.Array:
-        """``max over axis 2 of after_first_product(z)`` for (B, M, K, widths[0]) z; in training
-        mode the last layer's BatchNorm -> ReLU is applied after the max
-        (``batch_norm_relu_max``), so the (B, M, K, widths[-1]) activations and their dense
-        max-pool gradient are never formed. Gradient to the first maximal neighbour, as
-        ``_max_over_neighbors``."""
+        """``max over axis 2 of after_first_product(z)`` for (B, M, K, widths[0]) z, with the last
+        layer's BatchNorm -> ReLU applied after the max (``batch_norm_relu_max``; in eval mode the
+        affine map's sign picks max or min): the (B, M, K, widths[-1]) activations are never
+        formed. Gradient to the first maximal neighbour, as ``_max_over_neighbors``."""
         if self.use_bias or not self.final_activation:
             raise ValueError(
                 "pooled_after_first_product needs a bias-free SharedMLP with a final ReLU"
