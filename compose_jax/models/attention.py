@@ -17,14 +17,9 @@ Implementations (``implementation=``):
   "einsum" forward and 2.3x forward + backward (one layer; docs/performance.md).
 - ``"jax"`` / ``"cudnn"``: ``jax.nn.dot_product_attention`` (the library kernel; cuDNN's fused
   flash attention on a GPU).
-- ``"elementwise"``: for a query or a few per row (the relation step's one query per keypoint
-  over its 16-32 neighbours): the logits as a product summed over Dh and the output as a
-  weighted sum over S, no matmul at all. XLA fuses each into one pass; the einsum form there is
-  a batch of (1 x Dh) @ (Dh x S) products, which its CPU dot emitter runs one by one. Float32
-  products whatever the matmul dtype.
-- ``"auto"`` (default): the library kernel on an accelerator; on CPU "elementwise" for a single
-  query, "blockwise" when the logits of one head reach ``BLOCKWISE_MIN_LOGITS`` entries and
-  "einsum" otherwise (the decoder's 64 queries), where loop overhead would win.
+- ``"auto"`` (default): the library kernel on an accelerator; on CPU "blockwise" when the logits
+  of one head reach ``BLOCKWISE_MIN_LOGITS`` entries and "einsum" for smaller problems (the
+  decoder's 64 queries, the relation step's 16-32 neighbours), where loop overhead would win.
 """
 
 from __future__ import annotations
@@ -38,7 +33,7 @@ from jax import lax
 
 from compose_jax.models import _matmul
 
-IMPLEMENTATIONS = ("auto", "einsum", "elementwise", "blockwise", "jax", "cudnn")
+IMPLEMENTATIONS = ("auto", "einsum", "blockwise", "jax", "cudnn")
 
 # "auto" on CPU: blockwise from this many logits per head (T * S) on.
 BLOCKWISE_MIN_LOGITS = 256 * 256
@@ -57,8 +52,6 @@ def resolve_implementation(implementation: str, num_queries: int = 0, num_keys: 
     if implementation == "auto":
         if jax.default_backend() != "cpu":
             return "jax"
-        if num_queries == 1:
-            return "elementwise"
         return "blockwise" if num_queries * num_keys >= BLOCKWISE_MIN_LOGITS else "einsum"
     return implementation
 
@@ -79,8 +72,8 @@ def scaled_dot_product_attention(
       v: (B, S, H, Dh) float values.
       key_mask: optional (B, S) bool, False marks keys to ignore. Every query must see at least
         one valid key.
-      implementation: "auto", "einsum", "elementwise", "blockwise", "jax"
-        (``jax.nn.dot_product_attention``) or "cudnn" (see the module docstring).
+      implementation: "auto", "einsum", "blockwise", "jax" (``jax.nn.dot_product_attention``)
+        or "cudnn" (see the module docstring).
 
     Returns:
       (B, T, H, Dh) attended values, dtype of ``v``.
@@ -96,8 +89,6 @@ def scaled_dot_product_attention(
     impl = resolve_implementation(implementation, q.shape[1], k.shape[1])
     if impl == "blockwise":
         return blockwise_attention(q, k, v, key_mask=key_mask)
-    if impl == "elementwise":
-        return _elementwise_attention(q, k, v, key_mask)
     if impl != "einsum":
         mask = None if key_mask is None else key_mask[:, None, None, :]
         return jax.nn.dot_product_attention(
@@ -110,17 +101,6 @@ def scaled_dot_product_attention(
         logits = jnp.where(key_mask[:, None, None, :], logits, big_neg)
     weights = jax.nn.softmax(logits, axis=-1)
     return _matmul.einsum("bhts,bshd->bthd", weights, v).astype(v.dtype)
-
-
-def _elementwise_attention(q, k, v, key_mask):
-    """The "elementwise" implementation: (B, T, H, Dh) x (B, S, H, Dh) through (B, T, S, H)
-    logits formed as products summed over Dh; meant for T of 1 or a few."""
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    logits = jnp.sum(q[:, :, None] * k[:, None], axis=-1) * scale  # (B, T, S, H)
-    if key_mask is not None:
-        logits = jnp.where(key_mask[:, None, :, None], logits, jnp.finfo(logits.dtype).min)
-    weights = jax.nn.softmax(logits, axis=2)
-    return jnp.sum(weights[..., None] * v[:, None], axis=2).astype(v.dtype)
 
 
 def multi_head_attention(

@@ -30,7 +30,7 @@ def _np_attention(q, k, v, mask=None):
     return out
 
 
-@pytest.mark.parametrize("impl", ["einsum", "elementwise", "jax", "auto", "blockwise"])
+@pytest.mark.parametrize("impl", ["einsum", "jax", "auto", "blockwise"])
 @pytest.mark.parametrize("masked", [False, True])
 def test_scaled_dot_product_attention_matches_numpy(impl, masked):
     kq, kk, kv, km = jax.random.split(jax.random.key(0), 4)
@@ -40,35 +40,6 @@ def test_scaled_dot_product_attention_matches_numpy(impl, masked):
     mask = jax.random.bernoulli(km, 0.6, (2, 7)).at[:, 0].set(True) if masked else None
     out = scaled_dot_product_attention(q, k, v, key_mask=mask, implementation=impl)
     np.testing.assert_allclose(out, _np_attention(q, k, v, mask), atol=1e-5)
-
-
-def test_single_query_attention_is_elementwise_on_cpu_and_matches_einsum_in_float64_gradient():
-    from compose_jax.models.attention import resolve_implementation
-
-    if jax.default_backend() == "cpu":
-        assert resolve_implementation("auto", 1, 32) == "elementwise"
-    assert resolve_implementation("auto", 64, 32) != "elementwise"
-    with jax.enable_x64(True):
-        ks = jax.random.split(jax.random.key(5), 4)
-        q = jax.random.normal(ks[0], (6, 1, 2, 4), jnp.float64)
-        k = jax.random.normal(ks[1], (6, 9, 2, 4), jnp.float64)
-        v = jax.random.normal(ks[2], (6, 9, 2, 4), jnp.float64)
-        mask = jax.random.bernoulli(ks[3], 0.6, (6, 9)).at[:, 0].set(True)
-
-        def elem(q, k, v):
-            return scaled_dot_product_attention(
-                q, k, v, key_mask=mask, implementation="elementwise"
-            )
-
-        def plain(q, k, v):
-            return scaled_dot_product_attention(q, k, v, key_mask=mask, implementation="einsum")
-
-        np.testing.assert_allclose(elem(q, k, v), _np_attention(q, k, v, mask), atol=1e-12)
-        g_elem = jax.grad(lambda *a: jnp.sum(elem(*a) ** 2), argnums=(0, 1, 2))(q, k, v)
-        g_plain = jax.grad(lambda *a: jnp.sum(plain(*a) ** 2), argnums=(0, 1, 2))(q, k, v)
-        for a, b in zip(g_elem, g_plain):
-            np.testing.assert_allclose(a, b, atol=1e-12)
-        jax.test_util.check_grads(elem, (q, k, v), order=1, modes=("rev",), eps=1e-6)
 
 
 # (T, S, key_block, query_block, entries): one block; several key blocks with an online
