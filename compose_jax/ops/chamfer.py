@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from compose_jax.ops._reduce import first_argmin
 from compose_jax.ops._types import Chamfer
 from compose_jax.ops._validate import check_mask, check_points, check_positive_int, safe_sqrt
 
@@ -41,7 +40,7 @@ def _nearest(a, b, b_mask, block: int):
         diff = [ab[:, :, None, c] - bc[c] for c in range(3)]
         d = (diff[0] * diff[0] + diff[1] * diff[1]) + diff[2] * diff[2]
         d = jnp.where(b_mask[:, None, :], d, inf)
-        return None, first_argmin(d, axis=2)
+        return None, jnp.argmin(d, axis=2).astype(jnp.int32)
 
     if n_blocks == 1:
         nn = one_block(None, blocks[0])[1][None]

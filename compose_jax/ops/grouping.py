@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from compose_jax.ops._reduce import first_argmin
 from compose_jax.ops._types import Neighbors
 from compose_jax.ops._validate import (
     check_array,
@@ -168,7 +167,7 @@ def _knn_by_min_passes(queries, points, k, mask):
         d2 = jnp.where(mask[:, None, :], d2, inf)
         for prev in picks:
             d2 = jnp.where(iota == prev, inf, d2)
-        picks.append(first_argmin(d2, axis=-1, keepdims=True))
+        picks.append(jnp.argmin(d2, axis=-1, keepdims=True).astype(jnp.int32))
     return jnp.concatenate(picks, axis=-1)
 
 
