@@ -69,93 +69,12 @@ def _bn_relu_bwd(res, cts):
 batch_norm_relu.defvjp(_bn_relu_fwd, _bn_relu_bwd)
 
 
-@jax.custom_vjp
-def batch_norm_relu_max(z: jax.Array, scale: jax.Array, bias: jax.Array, eps: float):
-    """``max_k batch_norm_relu(z)`` over the neighbour axis, without forming the (B, M, K, C)
-    activations: the last layer of a PointNet++ grouping MLP followed by its max-pooling.
-
-    Args:
-      z: (B, M, K, C) float pre-activations; statistics are over the B * M * K rows, as
-        ``batch_norm_relu`` on ``z.reshape(-1, C)`` takes them.
-      scale, bias: (C,) float BatchNorm affine parameters.
-      eps: variance epsilon.
-
-    Returns:
-      (pooled (B, M, C), mean (C,), var (C,)): ``pooled`` equal (bitwise) to
-      ``max(batch_norm_relu(z.reshape(-1, C))[0].reshape(z.shape), axis=2)``, mean and var as
-      ``batch_norm_relu`` returns them (no gradient).
-
-    Why it is exact: per channel, ``relu((z - mean) * (inv * scale) + bias)`` is a chain of
-    monotone float operations in z, non-decreasing when ``scale >= 0`` and non-increasing when
-    ``scale < 0`` (``inv`` > 0), so its maximum over the neighbours is its value at the largest z
-    (or the smallest): the normalisation runs on (B, M, C) instead of (B, M, K, C). The gradient
-    goes to the first neighbour attaining that z (the max-pooling rule of ``_max_over_neighbors``),
-    and the BatchNorm gradient's two channel sums, non-zero only at those slots, are taken on
-    (B, M, C); the only (B, M, K, C) pass of the backward is the one that writes dz.
-    """
-    return _bn_relu_max_fwd(z, scale, bias, eps)[0]
-
-
-def _select_extreme(z, scale):
-    """Per (b, m, c): the largest z over K where ``scale >= 0``, else the smallest; and the first
-    slot attaining it (int32)."""
-    pick = jnp.where(scale >= 0, jnp.max(z, axis=2), jnp.min(z, axis=2))
-    slots = jax.lax.broadcasted_iota(jnp.int32, z.shape, 2)
-    arg = jnp.min(jnp.where(z == pick[:, :, None, :], slots, z.shape[2] - 1), axis=2)
-    return pick, arg
-
-
-def _bn_relu_max_fwd(z, scale, bias, eps):
-    if z.ndim != 4:
-        raise ValueError(f"z must be (B, M, K, C), got {z.shape}")
-    rows = z.reshape(-1, z.shape[-1])
-    mean = jnp.mean(rows, axis=0)
-    var = jnp.maximum(jnp.mean(rows * rows, axis=0) - mean * mean, 0.0)
-    inv = jax.lax.rsqrt(var + eps)
-    pick, arg = _select_extreme(z, scale)
-    pooled = jax.nn.relu((pick - mean) * (inv * scale) + bias)
-    return (pooled, mean, var), (z, pick, arg, mean, inv, scale, bias)
-
-
-def _bn_relu_max_bwd(res, cts):
-    z, pick, arg, mean, inv, scale, bias = res
-    g = cts[0]  # (B, M, C); the statistics outputs carry no gradient
-    zhat_pick = (pick - mean) * inv
-    gh = jnp.where(zhat_pick * scale + bias > 0, g, 0.0)  # dy after the ReLU, at the argmax slots
-    dbias = jnp.sum(gh, axis=(0, 1))
-    dscale = jnp.sum(gh * zhat_pick, axis=(0, 1))
-    n = z.shape[0] * z.shape[1] * z.shape[2]
-    slots = jax.lax.broadcasted_iota(jnp.int32, z.shape, 2)
-    dyh = jnp.where(slots == arg[:, :, None, :], gh[:, :, None, :], 0.0)
-    zhat = (z - mean) * inv
-    dz = (scale * inv) * (dyh - dbias / n - zhat * (dscale / n))
-    return dz.astype(z.dtype), dscale, dbias, None
-
-
-batch_norm_relu_max.defvjp(_bn_relu_max_fwd, _bn_relu_max_bwd)
-
-
 def _bn_relu(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
     """relu(norm(z)) for 2-D z; in training mode through ``batch_norm_relu`` with nnx.BatchNorm's
     running-average update."""
     if norm.use_running_average or not norm.use_fast_variance:
         return jax.nn.relu(norm(z))
     y, mean, var = batch_norm_relu(z, norm.scale[...], norm.bias[...], norm.epsilon)
-    m = norm.momentum
-    norm.mean[...] = jax.lax.stop_gradient(m * norm.mean[...] + (1 - m) * mean)
-    norm.var[...] = jax.lax.stop_gradient(m * norm.var[...] + (1 - m) * var)
-    return y
-
-
-def _bn_relu_max(norm: nnx.BatchNorm, z: jax.Array) -> jax.Array:
-    """max over axis 2 of relu(norm(z)) for (B, M, K, C) z, the normalisation after the max;
-    in training mode through ``batch_norm_relu_max`` with nnx.BatchNorm's running update."""
-    if norm.use_running_average or not norm.use_fast_variance:
-        if norm.use_running_average:  # a per-channel affine map: its sign picks max or min
-            pick, _ = _select_extreme(z, norm.scale[...])
-            return jax.nn.relu(norm(pick))
-        return _max_over_neighbors(jax.nn.relu(norm(z.reshape(-1, z.shape[-1])).reshape(z.shape)))
-    y, mean, var = batch_norm_relu_max(z, norm.scale[...], norm.bias[...], norm.epsilon)
     m = norm.momentum
     norm.mean[...] = jax.lax.stop_gradient(m * norm.mean[...] + (1 - m) * mean)
     norm.var[...] = jax.lax.stop_gradient(m * norm.var[...] + (1 - m) * var)
@@ -215,27 +134,6 @@ class SharedMLP(nnx.Module):
             z = linear(layer, x)
             x = norm(z) if i == last and not self.final_activation else _bn_relu(norm, z)
         return x.reshape(*lead, x.shape[-1])
-
-    def pooled_after_first_product(self, z: jax.Array) -> jax.Array:
-        """``max over axis 2 of after_first_product(z)`` for (B, M, K, widths[0]) z, with the last
-        layer's BatchNorm -> ReLU applied after the max (``batch_norm_relu_max``; in eval mode the
-        affine map's sign picks max or min): the (B, M, K, widths[-1]) activations are never
-        formed. Gradient to the first maximal neighbour, as ``_max_over_neighbors``."""
-        if self.use_bias or not self.final_activation:
-            raise ValueError(
-                "pooled_after_first_product needs a bias-free SharedMLP with a final ReLU"
-            )
-        if z.ndim != 4:
-            raise ValueError(f"z must be (B, M, K, C), got {z.shape}")
-        lead = z.shape[:-1]
-        x = z.reshape(-1, z.shape[-1])
-        last = len(self.linears) - 1
-        for i, (layer, norm) in enumerate(zip(self.linears, self.norms)):
-            if i > 0:
-                x = linear(layer, x)
-            if i < last:
-                x = _bn_relu(norm, x)
-        return _bn_relu_max(self.norms[last], x.reshape(*lead, x.shape[-1]))
 
     def after_first_product(self, z: jax.Array) -> jax.Array:
         """The MLP given its first layer's product z = x W1 (..., widths[0]): BN -> ReLU, then the
@@ -336,12 +234,11 @@ class SetAbstractionMSG(nnx.Module):
                 if features is not None:
                     z = z + gather_points(matmul(features, w1[3:]), nb.idx)
             with jax.named_scope("mlp"):
-                # the MLP and the max over the K neighbours, the last BN -> ReLU after the max
-                # (exact: SharedMLP.pooled_after_first_product); unfilled slots repeat the first
-                # hit, so the max over all K slots is the max over the hits
-                pooled = mlp.pooled_after_first_product(z)  # (B, M, C)
+                h = mlp.after_first_product(z)  # (B, M, K, C)
             with jax.named_scope("pool"):
-                # a centre with no hit (only possible with masked points) gets 0
+                # Unfilled slots repeat the first hit, so the max over all K slots is the max
+                # over the hits; a centre with no hit (only possible with masked points) gets 0.
+                pooled = _max_over_neighbors(h)
                 outs.append(jnp.where(jnp.any(nb.mask, axis=2)[..., None], pooled, 0.0))
         return centers, jnp.concatenate(outs, axis=-1)
 
