@@ -116,22 +116,22 @@ def agpose_loss(
     Returns:
       (total (B,), {"pose", "nocs", "cd", "diversity", "recon", "delta": (B,) weighted}).
     """
-    pts, kpt = batch["points"], output.keypoints
-    rot = canonical_rotation(batch["rotation"], batch["category"], symmetric_categories)
-    t_gt, s_gt = batch["translation"], batch["size"]
-    mask = None
-    if obj_aware:
-        mask = batch.get("pc_mask")
-        if mask is None:
-            if "model_points" not in batch:
-                raise ValueError(
-                    "agpose_loss(obj_aware=True) needs batch['pc_mask'] or ['model_points']"
+    with jax.named_scope("loss"):  # the whole loss, as losses/_total.py scopes ComPose's
+        pts, kpt = batch["points"], output.keypoints
+        rot = canonical_rotation(batch["rotation"], batch["category"], symmetric_categories)
+        t_gt, s_gt = batch["translation"], batch["size"]
+        mask = None
+        if obj_aware:
+            mask = batch.get("pc_mask")
+            if mask is None:
+                if "model_points" not in batch:
+                    raise ValueError(
+                        "agpose_loss(obj_aware=True) needs batch['pc_mask'] or ['model_points']"
+                    )
+                mask = inlier_mask(
+                    pts, batch["model_points"], rot, t_gt, s_gt, threshold=outlier_threshold
                 )
-            mask = inlier_mask(
-                pts, batch["model_points"], rot, t_gt, s_gt, threshold=outlier_threshold
-            )
-        mask = jnp.asarray(mask).astype(bool)
-    with jax.named_scope("loss"):  # a row of `bin/bench model --breakdown`
+            mask = jnp.asarray(mask).astype(bool)
         terms = {
             "pose": pose_loss(output.rotation, output.translation, output.size, rot, t_gt, s_gt),
             "nocs": nocs_loss(output.keypoint_nocs, kpt, rot, t_gt, s_gt),
@@ -140,5 +140,5 @@ def agpose_loss(
             "recon": reconstruction_loss(pts, output.reconstruction, mask=mask),
             "delta": jnp.mean(safe_norm(output.recon_delta), axis=-1),
         }
-    terms = {k: getattr(weights, k) * v for k, v in terms.items()}
-    return sum(terms.values()), terms
+        terms = {k: getattr(weights, k) * v for k, v in terms.items()}
+        return sum(terms.values()), terms
