@@ -29,6 +29,7 @@ def two_stage_loss(
     score_temperature: float = 0.05,
     agpose_kwargs: Mapping[str, Any] | None = None,
     symmetric_categories: tuple[int, ...] = NOCS_SYMMETRIC_IDS,
+    detach_input_targets: bool = True,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Per-example loss of the cascade.
 
@@ -42,13 +43,25 @@ def two_stage_loss(
       squared_chamfer, chamfer_factor, score_temperature: as for ``compose_loss``.
       agpose_kwargs: keyword arguments of ``agpose_loss`` (weights, thresholds).
       symmetric_categories: ids whose GT yaw is removed in AG-Pose's pose and NOCS losses.
+      detach_input_targets: AG-Pose's objective uses its input cloud as a target twice (the
+        keypoint-to-input distance ``cd`` and the reconstruction Chamfer ``recon``); in AG-Pose
+        that cloud is data. Here it is P_com, and with gradients through the target side the
+        cheapest descent moves the completion onto AG-Pose's reconstruction instead of the
+        object: in a joint run L_com rose from 0.16 to 4.0 within 50 steps while ``recon``
+        fell from 8.0 to 0.23 (docs/compare.md). True (default) treats P_com as a constant in
+        those targets; the gradients of every term still reach the completion through
+        AG-Pose's network, whose input P_com is. False: the undetached form, kept for that
+        measurement.
 
     Returns:
       (total (B,), terms): AG-Pose's weighted terms under ``agpose/<name>``; with ``joint`` also
       ``com``, ``com_miss``, ``com_kpt``, ``com_dense`` and ``score`` (unweighted, as
       ``compose_loss`` reports them).
     """
-    pose_batch = dict(batch, points=output.pose_points)  # AG-Pose's input is P_com
+    points = output.pose_points  # AG-Pose's input is P_com
+    if detach_input_targets:
+        points = jax.lax.stop_gradient(points)
+    pose_batch = dict(batch, points=points)
     pose_total, pose_terms = agpose_loss(
         output.pose,
         pose_batch,

@@ -111,6 +111,37 @@ def test_joint_gradients_reach_the_completion_through_pcom(joint):
     assert max(float(jnp.max(jnp.abs(g))) for g in backbone) > 0
 
 
+@pytest.mark.parametrize("detach", [True, False])
+def test_agpose_targets_built_from_pcom_are_constants(joint, detach):
+    # AG-Pose's cd and recon terms use its input cloud as a target. With AG-Pose's outputs held
+    # fixed, the loss may depend on P_com only through those targets: detached (the default)
+    # that dependence has no gradient, so the completion cannot be pulled onto AG-Pose's
+    # reconstruction; undetached it has one.
+    batch = _batch(seed=2)
+
+    def train_forward(m, b):
+        m.train()
+        return apply(m, b, key=jax.random.key(5))
+
+    out = _jit(joint, train_forward)(batch)
+
+    @jax.jit
+    def grad(points):
+        def total(p):
+            value, _ = two_stage_loss(out._replace(pose_points=p), batch, joint=True,
+                                      weights=LossWeights(), detach_input_targets=detach)  # fmt: skip
+            return value.sum()
+
+        return jax.grad(total)(points), total(points)
+
+    g, total = grad(out.pose_points)
+    assert np.isfinite(np.asarray(total)).all() and np.isfinite(np.asarray(g)).all()
+    if detach:
+        np.testing.assert_array_equal(g, 0.0)
+    else:
+        assert float(jnp.max(jnp.abs(g))) > 1e-3
+
+
 def _batch_norms(module):
     return [n for _, n in nnx.iter_graph(module) if isinstance(n, nnx.BatchNorm)]
 
