@@ -52,6 +52,7 @@ def main(argv):
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
     logging.getLogger("compose_jax").setLevel(logging.INFO)
     from compose_jax.compare import run_comparison
+    from compose_jax.compare.runner import UnfinishedStage
 
     prepare_process()
     if min(_STEPS.value, _BATCH.value, _FRAMES.value, _SPEED_B.value) < 1:
@@ -65,6 +66,9 @@ def main(argv):
     except ValueError as err:
         print(f"bin/compare: error: {err}", file=sys.stderr)
         return 2
+    except UnfinishedStage as err:  # a SIGTERM'd training: resumable, so not an error of input
+        print(f"bin/compare: stopped: {err}", file=sys.stderr)
+        return 3
     print(f"wrote {_OUT.value}/compare.md")
     return 0
 

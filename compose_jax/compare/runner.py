@@ -156,6 +156,10 @@ def _read_row(path: str, budget: dict) -> dict | None:
     return row if row.get("budget") == budget else None
 
 
+class UnfinishedStage(RuntimeError):
+    """A training stage returned before its budget (stopped by a signal): nothing is scored."""
+
+
 def run_system(system: str, base, out_dir: str, budget: dict, *, progress: bool = True) -> dict:
     """Trains (or resumes) every stage of ``system``, evaluates it, writes its row JSON."""
     from compose_jax.train import train_and_evaluate
@@ -164,7 +168,13 @@ def run_system(system: str, base, out_dir: str, budget: dict, *, progress: bool 
     for stage in stages:
         workdir = os.path.join(out_dir, stage.name)
         before, start = _uptime(), time.time()
-        train_and_evaluate(stage.config, workdir)
+        state = train_and_evaluate(stage.config, workdir)
+        if int(state.step) < int(stage.config.train.num_steps):  # stopped by a signal
+            raise UnfinishedStage(
+                f"{system}: stage {stage.name} stopped at step {int(state.step)} of "
+                f"{int(stage.config.train.num_steps)} ({workdir}); run the same command again "
+                "to resume it (no row is written for an unfinished system)"
+            )
         log.append({"stage": stage.name, "workdir": os.path.abspath(workdir),
                     "train_wall_s": time.time() - start, "uptime_before": before,
                     "uptime_after": _uptime()})  # fmt: skip

@@ -109,6 +109,26 @@ def test_finished_rows_are_not_rerun(first_run, tmp_path, monkeypatch):
     assert runner.stream_id(at_budget(more_workers)) == rows["oracle"]["budget"]["data"]
 
 
+def test_a_stage_stopped_early_is_not_scored(tmp_path, monkeypatch):
+    # a SIGTERM makes train_and_evaluate return at the step it reached; bin/compare must not go
+    # on to score that run under the full budget's name
+    import types
+
+    import compose_jax.train as train_mod
+
+    monkeypatch.setattr(train_mod, "train_and_evaluate",
+                        lambda config, workdir: types.SimpleNamespace(step=1))  # fmt: skip
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("an unfinished run was evaluated")
+
+    monkeypatch.setattr(runner, "evaluate_row", refuse)
+    with pytest.raises(runner.UnfinishedStage, match="oracle: stage oracle stopped at step 1 of 2"):
+        compare.run_comparison(str(tmp_path), _base(), progress=False, systems=("oracle",),
+                               **BUDGET)  # fmt: skip
+    assert not os.path.exists(tmp_path / "rows" / "oracle.json")
+
+
 def test_unknown_system_and_rgbd_base_are_errors(tmp_path):
     with pytest.raises(ValueError, match="unknown"):
         compare.run_comparison(str(tmp_path), _base(), systems=("posenet",), **BUDGET)
