@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -88,8 +89,7 @@ def run_pass(predictor, frames, results_dir: str, *, preset: str, iou_mode: str,
         from tqdm import tqdm
 
         frames = tqdm(frames, desc=os.path.basename(results_dir), unit="frame")
-    for frame in frames:
-        out = predictor(frame.inputs)
+    for frame, out in predict_frames(predictor, frames):
         result = frame_result(frame, out)
         path = os.path.join(results_dir, frame.name)
         write_result_pickle(path, result)
@@ -111,6 +111,43 @@ def run_pass(predictor, frames, results_dir: str, *, preset: str, iou_mode: str,
     if records and instances_path:
         write_records(records, instances_path)
     return nocs.compute(), completion.compute(), examples
+
+
+def predict_frames(predictor, frames: Iterable[Frame]) -> Iterator[tuple[Frame, dict]]:
+    """(frame, network outputs of its inputs) for every frame, in order.
+
+    A `Predictor` pads every call to its `batch_size`; a frame holds one to a few instances, so
+    calling it frame by frame would run mostly padding (a procedural test frame has 1.6
+    instances: 93 % of a batch of 24). The inputs of consecutive frames are therefore pooled
+    into one call of at most `batch_size` instances (a frame larger than that alone is split by
+    the predictor) and the outputs handed back per frame. In eval mode every instance's outputs
+    depend on its own input only, so the pooling changes no number (tested bitwise). A callable
+    without a `batch_size` attribute is called once per frame.
+    """
+    size = int(getattr(predictor, "batch_size", 0) or 0)
+    if size <= 1:
+        for frame in frames:
+            yield frame, predictor(frame.inputs)
+        return
+    pending: list[Frame] = []
+    count = 0
+    for frame in frames:
+        if pending and count + len(frame.inputs) > size:
+            yield from _pooled(predictor, pending)
+            pending, count = [], 0
+        pending.append(frame)
+        count += len(frame.inputs)
+    if pending:
+        yield from _pooled(predictor, pending)
+
+
+def _pooled(predictor, frames: list[Frame]) -> Iterator[tuple[Frame, dict]]:
+    out = predictor([x for f in frames for x in f.inputs])
+    start = 0
+    for frame in frames:
+        n = len(frame.inputs)
+        yield frame, {k: v[start : start + n] for k, v in out.items()}
+        start += n
 
 
 def _match_to_gt(frame: Frame, result: dict, completion: CompletionEvaluator,

@@ -100,6 +100,36 @@ def test_evaluate_checkpoint_on_the_clutter_split(workdir):
         evaluate_checkpoint(workdir, num_frames=1, occlusion=0.0, split="val", progress=False)
 
 
+def test_frames_share_network_calls_and_get_their_own_outputs_bitwise(workdir):
+    # bin/evaluate pools consecutive frames' instances into one padded call; every frame must
+    # get exactly the outputs a call of its own gives (the padding and the neighbours in the
+    # batch change no bit in eval mode), in fewer calls.
+    from compose_jax.inference.evaluate import predict_frames
+    from compose_jax.inference.frames import make_frames
+    from compose_jax.inference.predictor import Predictor
+    from compose_jax.inference.runs import open_run
+    from compose_jax.train import model_config
+
+    run = open_run(workdir)
+    mcfg = model_config(run.config)
+    predictor = Predictor(run.model, use_rgb=mcfg.use_rgb, batch_size=5)
+    frames = list(make_frames(run.config.data, mcfg, occlusion=0.0, num_frames=8))
+    sizes = [len(f.inputs) for f in frames]
+    assert sum(sizes) > 5 and max(sizes) < 5  # two pooled calls at least, none split
+    alone = [predictor(f.inputs) for f in frames]
+    calls = []
+    forward = predictor.forward
+    predictor.forward = lambda *a: calls.append(1) or forward(*a)
+    pooled = list(predict_frames(predictor, frames))
+    assert [f.name for f, _ in pooled] == [f.name for f in frames]
+    assert 2 <= len(calls) < len(frames)
+    for (frame, out), ref in zip(pooled, alone):
+        assert set(out) == set(ref)
+        for k in ref:
+            assert out[k].shape[0] == len(frame.inputs)
+            np.testing.assert_array_equal(out[k], ref[k], err_msg=f"{frame.name} {k}")
+
+
 def test_bin_predict_point_cloud(workdir, tmp_path):
     import trimesh
 
