@@ -45,13 +45,13 @@ def two_stage_loss(
       symmetric_categories: ids whose GT yaw is removed in AG-Pose's pose and NOCS losses.
       detach_input_targets: AG-Pose's objective uses its input cloud as a target twice (the
         keypoint-to-input distance ``cd`` and the reconstruction Chamfer ``recon``); in AG-Pose
-        that cloud is data. Here it is P_com, and with gradients through the target side the
-        cheapest descent moves the completion onto AG-Pose's reconstruction instead of the
-        object: in a joint run L_com rose from 0.16 to 4.0 within 50 steps while ``recon``
-        fell from 8.0 to 0.23 (docs/compare.md). True (default) treats P_com as a constant in
-        those targets; the gradients of every term still reach the completion through
-        AG-Pose's network, whose input P_com is. False: the undetached form, kept for that
-        measurement.
+        that cloud is data, a constant. Here it is P_com: True (default) keeps it a constant in
+        those two targets, so that no term can be lowered by moving the completion onto
+        AG-Pose's own reconstruction; the gradients of every term still reach the completion
+        through AG-Pose's network, whose input P_com is. False: gradients through the targets
+        too. (The undetached form was run for 56 steps of the 800 x 24 budget: L_com rose from
+        0.16 to 4.0 in both forms alike, so that rise does not come from this path;
+        docs/compare.md.)
 
     Returns:
       (total (B,), terms): AG-Pose's weighted terms under ``agpose/<name>``; with ``joint`` also
