@@ -26,7 +26,7 @@ from compose_jax.cli import prepare_process
 def _define_flags() -> None:
     """This command's flags, defined on first call (see `compose_jax.cli`)."""
     global _RESULTS, _CONFIG, _WORKDIR, _STEP, _OUT, _FRAMES, _OCC, _BATCH
-    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT, _MODEL, _DINOV2, _SPLIT
+    global _EXAMPLES, _SPEED, _PRESET, _IOU, _TIES, _JSON, _PLOT, _MODEL, _DINOV2, _SPLIT, _SIZE
     _RESULTS = flags.DEFINE_string("results", None, "folder of per-image result pickles (*.pkl)")
     _CONFIG = config_flags.DEFINE_config_file(
         "config", None, "run config whose data section picks the test set"
@@ -63,6 +63,12 @@ def _define_flags() -> None:
     )
     _JSON = flags.DEFINE_string("json", None, "--results: write the metrics as JSON here")
     _PLOT = flags.DEFINE_string("plot", None, "--results: write AP-versus-threshold curves here")
+    _SIZE = flags.DEFINE_string(
+        "size_from",
+        None,
+        "ComPose only: read the size by this rule (completion, nocs, completion_scaled, "
+        "nocs_scaled, trimmed_scaled) instead of the network's own (docs/evaluation.md)",
+    )
 
 
 def main(argv):
@@ -107,6 +113,7 @@ def main(argv):
             num_examples=_EXAMPLES.value,
             speed=_SPEED.value,
             tie_order=_TIES.value or "stable",
+            size_from=_SIZE.value,
             **common,
         )
     except (ValueError, FileNotFoundError) as e:

@@ -8,6 +8,7 @@ metrics, AP curves and a sheet of examples. Host-side loop; the network runs jit
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -175,6 +176,7 @@ def evaluate_checkpoint(
     preset: str | None = None, iou_mode: str = "legacy", tie_order: str = "stable",
     batch_size: int = 8, num_examples: int = 4, speed: bool = False, progress: bool = True,
     model_dir: str | None = None, dinov2_weights: str | None = None, split: str = "test",
+    size_from: str | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Evaluates the checkpoint of `workdir` (or the exported model `model_dir`) and writes
     everything to `out_dir`.
@@ -197,6 +199,9 @@ def evaluate_checkpoint(
       batch_size: padded inference batch.
       num_examples: instances in the example sheet.
       speed: also time the network at batch 1 and `batch_size` (see `speed.measure_speed`).
+      size_from: a ComPose network's size rule (`models.config.SIZE_SOURCES`) instead of the one
+        it was trained with: the size is read off the outputs after the fit and no loss sees
+        it, so any rule applies to a trained network (docs/evaluation.md, "The size rule").
 
     Returns:
       the dict written to `metrics.json`, plus "out_dir".
@@ -211,6 +216,8 @@ def evaluate_checkpoint(
     run = open_model(workdir, model_dir=model_dir, step=step, dinov2_weights=dinov2_weights)
     model, run_config, step = run.model, run.config, run.step  # the step actually restored
     mcfg = model_config(run_config)
+    if size_from is not None:
+        mcfg = with_size_rule(model, mcfg, size_from)
     data_cfg = (config if config is not None else run_config).data
     preset = preset or dataset_preset(data_cfg.dataset)
     out_dir = out_dir or default_out_dir(workdir, model_dir, step) + (
@@ -224,6 +231,8 @@ def evaluate_checkpoint(
                                "num_frames": num_frames}  # fmt: skip
     if model_dir:
         summary["model"] = run.workdir  # the export folder; "step" is the step it came from
+    if getattr(mcfg, "size_from", None) is not None:
+        summary["size_from"] = mcfg.size_from
     tables, metrics = [], {}
     method = METHOD_NAMES.get(getattr(mcfg, "arch", "compose"), "ComPose")  # the tables' row name
     for name, occ in passes.items():
@@ -266,6 +275,28 @@ def evaluate_checkpoint(
 
 # the network's name in the tables, by `model.arch` (a ComPoseConfig has none)
 METHOD_NAMES = {"compose": "ComPose", "agpose": "AG-Pose", "two_stage": "completion-then-pose"}
+
+
+def with_size_rule(model, model_cfg, size_from: str):
+    """Sets a ComPose `model`'s size rule in place and returns its config with that rule.
+
+    Raises:
+      ValueError: `size_from` is not a rule, or the network is not ComPose (AG-Pose and the
+        two-stage pipeline regress their size with a trained head).
+    """
+    from compose_jax.models.config import SIZE_SOURCES
+
+    if size_from not in SIZE_SOURCES:
+        raise ValueError(f"size_from: expected one of {SIZE_SOURCES}, got {size_from!r}")
+    arch = getattr(model_cfg, "arch", "compose")
+    if arch != "compose":
+        raise ValueError(
+            f"size_from={size_from!r} applies to ComPose only; this network is {arch!r}, whose "
+            "size is a trained output"
+        )
+    cfg = dataclasses.replace(model.config, size_from=size_from)
+    model.config = cfg
+    return cfg
 
 
 def dataset_preset(dataset: str) -> str:

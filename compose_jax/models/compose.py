@@ -7,10 +7,10 @@ dinov2_encoder.py), Linear to D] -> + PE(xyz) -> 2 SA blocks = F_P
 (relation.py) -> NOCS MLP -> O_kpt -> differentiable Umeyama(O_kpt -> P_kpt) -> R, t, s, size.
 Every position output is moved back by the centroid; rotation, scale, size and O_kpt are not.
 
-Size (``size_from``): "completion" (default) maps P_com into the canonical frame with the fitted pose,
-x = R^T (p - t) / s, and returns s * (max - min) per axis (docs/architecture.md §8 option b: the dense
-completion covers the whole object, the 64 NOCS keypoints may not reach its extremes); "nocs" uses
-s * (max - min) of O_kpt.
+Size (``size_from``, see ``size_from_outputs``): "nocs" (default) is s * (max - min) of O_kpt;
+"completion" maps P_com into the canonical frame with the fitted pose, x = R^T (p - t) / s, and
+returns s * (max - min) per axis (docs/architecture.md §8 options a and b). Measured on a trained
+network, "nocs" gives the best boxes (docs/evaluation.md, "The size rule").
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from flax import nnx
 from compose_jax.models import _matmul
 from compose_jax.models import dinov2_encoder as _dinov2_encoder  # noqa: F401  (registers "dinov2")
 from compose_jax.models.completion import KeypointCompletion
-from compose_jax.models.config import ComPoseConfig
+from compose_jax.models.config import SIZE_SOURCES, ComPoseConfig
 from compose_jax.models.image_encoder import build_image_encoder, gather_pixel_features
 from compose_jax.models.layers import MLP, PositionEmbedding, SelfAttentionBlock
 from compose_jax.models.pointnet2 import PointNet2MSG
@@ -218,13 +218,52 @@ class ComPose(nnx.Module):
 
 
 def _size(size_from, sim, p_com, o_kpt):
-    """Metric (B, 3) extents from the canonical-frame completion or from O_kpt."""
-    if size_from == "nocs":
-        return sim.scale[:, None] * (jnp.max(o_kpt, axis=1) - jnp.min(o_kpt, axis=1))
+    """Metric (B, 3) extents of the model's `size_from` rule (see `size_from_outputs`)."""
+    return size_from_outputs(size_from, sim.rotation, sim.translation, sim.scale, p_com, o_kpt)
+
+
+def size_from_outputs(rule, rotation, translation, scale, p_com, o_kpt):
+    """Metric (B, 3) box extents read off the network's outputs by one of `SIZE_SOURCES`.
+
+    The size is not trained (no loss term sees it), so the rule can be changed on a trained
+    network; scripts/size_variants.py scores every rule on one checkpoint.
+
+    Args:
+      rule: "completion": extents of R^T (P_com - t), the completed shape in the fitted object
+        frame at metric scale; "nocs": s * extents(O_kpt); "completion_scaled" /
+        "nocs_scaled": the same extents rescaled so that the box diagonal is the Umeyama scale s
+        (the NOCS frame has a unit box diagonal, so s estimates ||size||): the shape gives the
+        aspect ratios, the 64-point fit the magnitude; "trimmed_scaled": as completion_scaled
+        with the 2nd-98th percentile range per axis, so that a few stray completion points do
+        not stretch the box.
+      rotation (B, 3, 3), translation (B, 3), scale (B,): the fitted similarity (NOCS -> camera).
+      p_com (B, N, 3): the dense completion, in the same frame as `translation`.
+      o_kpt (B, M, 3): the keypoints' predicted NOCS.
+    """
+    if rule in ("nocs", "nocs_scaled"):
+        ext = jnp.max(o_kpt, axis=1) - jnp.min(o_kpt, axis=1)
+        return scale[:, None] * (_unit_diagonal(ext) if rule == "nocs_scaled" else ext)
     # s * extents(R^T (p - t) / s) = extents(R^T (p - t)): no division by a possibly-zero scale
-    rel = p_com - sim.translation[:, None, :]
-    canon = jnp.einsum("bij,bni->bnj", sim.rotation, rel, precision="highest")
-    return jnp.max(canon, axis=1) - jnp.min(canon, axis=1)
+    rel = p_com - translation[:, None, :]
+    canon = jnp.einsum("bij,bni->bnj", rotation, rel, precision="highest")
+    if rule == "completion":
+        return jnp.max(canon, axis=1) - jnp.min(canon, axis=1)
+    if rule == "completion_scaled":
+        ext = jnp.max(canon, axis=1) - jnp.min(canon, axis=1)
+    elif rule == "trimmed_scaled":
+        lo, hi = jnp.percentile(canon, jnp.array([2.0, 98.0]), axis=1)
+        ext = hi - lo
+    else:
+        raise ValueError(f"rule: expected one of {SIZE_SOURCES}, got {rule!r}")
+    return scale[:, None] * _unit_diagonal(ext)
+
+
+def _unit_diagonal(ext):
+    """ext / ||ext|| per row; a zero row (a collapsed shape) gives the cube's (1, 1, 1) / sqrt 3."""
+    sq = jnp.sum(ext * ext, axis=-1, keepdims=True)
+    ok = sq > 0
+    # the norm of a zero vector has no gradient: take the root of a safe value, not jnp.where after
+    return jnp.where(ok, ext / jnp.sqrt(jnp.where(ok, sq, 1.0)), 1.0 / np.sqrt(3.0))
 
 
 def check_category_ids(category, num_categories: int, *, name: str = "category") -> None:

@@ -15,7 +15,7 @@ from compose_jax.models._matmul import MATMUL_DTYPES
 
 COMPLETION_STRATEGIES = ("progressive", "static_query", "pointr", "adapointr", "partial_instance")
 NOCS_HEADS = ("regression", "bins")
-SIZE_SOURCES = ("completion", "nocs")
+SIZE_SOURCES = ("completion", "nocs", "completion_scaled", "nocs_scaled", "trimmed_scaled")
 # dinov2_variant: a released model (dinov2.dinov2_config names) or "file" (the file's own config)
 DINOV2_VARIANTS = (*DINOV2_NAMES, "file")
 DINOV2_PATCH = 14
@@ -105,7 +105,7 @@ class ComPoseConfig:
     nocs_head: str = "regression"  # NOCS_HEADS
     nocs_bins: int = 64
     nocs_hidden: int = 256
-    size_from: str = "completion"  # SIZE_SOURCES
+    size_from: str = "nocs"  # SIZE_SOURCES; measured against the others: docs/evaluation.md
 
     def __post_init__(self):
         _check_choice("completion", self.completion, COMPLETION_STRATEGIES)

@@ -130,6 +130,38 @@ def test_frames_share_network_calls_and_get_their_own_outputs_bitwise(workdir):
             np.testing.assert_array_equal(out[k], ref[k], err_msg=f"{frame.name} {k}")
 
 
+def _pickle(path):
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def test_evaluate_with_another_size_rule(workdir, tmp_path):
+    # the size is read off the outputs after the fit: another rule changes the boxes (and so
+    # the IoU columns) and nothing else
+    import types
+
+    from compose_jax.inference.evaluate import evaluate_checkpoint, with_size_rule
+    from compose_jax.models.config import ComPoseConfig
+
+    kw = dict(num_frames=2, occlusion=0.0, num_examples=0, progress=False)
+    a = evaluate_checkpoint(workdir, out_dir=str(tmp_path / "a"), **kw)
+    own = ComPoseConfig().size_from  # the run was trained with the default
+    other = "completion" if own != "completion" else "nocs"
+    b = evaluate_checkpoint(workdir, out_dir=str(tmp_path / "b"), size_from=other, **kw)
+    assert (a["size_from"], b["size_from"]) == (own, other)
+    for name in ("results_test_0000.pkl", "results_test_0001.pkl"):
+        ra, rb = (_pickle(tmp_path / d / "results_plain" / name) for d in "ab")
+        np.testing.assert_array_equal(ra["pred_RTs"], rb["pred_RTs"])
+        assert not np.allclose(ra["pred_scales"], rb["pred_scales"], rtol=1e-3)
+    pose_cols = ("5°2cm", "5°5cm", "10°2cm", "10°5cm")
+    ta, tb = a["plain"]["table_percent"]["mean"], b["plain"]["table_percent"]["mean"]
+    assert {k: ta[k] for k in pose_cols} == {k: tb[k] for k in pose_cols}
+    with pytest.raises(ValueError, match="size_from: expected one of"):
+        evaluate_checkpoint(workdir, out_dir=str(tmp_path / "c"), size_from="box", **kw)
+    with pytest.raises(ValueError, match="ComPose only"):
+        with_size_rule(None, types.SimpleNamespace(arch="agpose"), "nocs")
+
+
 def test_bin_predict_point_cloud(workdir, tmp_path):
     import trimesh
 

@@ -37,7 +37,7 @@ def flat(prefix, tree):
 
 
 def main():
-    cfg = dataclasses.replace(models.tiny_config(), attention_impl="einsum")
+    cfg = dataclasses.replace(models.tiny_config(), attention_impl="einsum", size_from="completion")
     graphdef, params, rest = models.split_model(models.create_model(cfg, 0))
     batch = {k: jnp.asarray(v) for k, v in make_batch(4, num_points=cfg.num_points).items()}
     kw = loss_kwargs(cfg)

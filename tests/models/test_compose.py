@@ -76,13 +76,14 @@ def test_size_sources(eval_forward, tiny_split, tiny_batch):
     _, params, rest = tiny_split
     out = eval_forward(params, rest, tiny_batch)[0]
     r, t, s = (np.asarray(x, np.float64) for x in (out.rotation, out.translation, out.scale))
-    canon = np.einsum("bij,bni->bnj", r, np.asarray(out.p_com, np.float64) - t[:, None])
-    np.testing.assert_allclose(out.size, canon.max(1) - canon.min(1), atol=1e-5)
     o = np.asarray(out.o_kpt, np.float64)
+    # the default rule: s x the extents of the keypoints' NOCS
+    np.testing.assert_allclose(out.size, s[:, None] * (o.max(1) - o.min(1)), rtol=1e-4)
+    canon = np.einsum("bij,bni->bnj", r, np.asarray(out.p_com, np.float64) - t[:, None])
     sim = umeyama(out.o_kpt, out.p_kpt)
-    nocs_size = _size("nocs", sim, out.p_com, out.o_kpt)
-    np.testing.assert_allclose(nocs_size, s[:, None] * (o.max(1) - o.min(1)), rtol=1e-4)
-    assert not np.allclose(nocs_size, out.size, rtol=1e-2)
+    completion = _size("completion", sim, out.p_com, out.o_kpt)
+    np.testing.assert_allclose(completion, canon.max(1) - canon.min(1), atol=1e-5)
+    assert not np.allclose(completion, out.size, rtol=1e-2)
 
 
 def test_rgbd_forward_and_pluggable_image_features(tiny_batch):

@@ -40,7 +40,8 @@ def _close(name, got, want, rtol=2e-4, floor=1e-6):
 @pytest.mark.parametrize("impl", ["auto", "blockwise"])
 def test_outputs_losses_and_gradients_match_the_pinned_implementation(impl):
     data = np.load(FIXTURE)
-    cfg = dataclasses.replace(models.tiny_config(), attention_impl=impl)
+    # the fixture was made with the size read off the completion (the default until 2026-12-22)
+    cfg = dataclasses.replace(models.tiny_config(), attention_impl=impl, size_from="completion")
     graphdef, params, rest = models.split_model(models.create_model(cfg, 1))
     params = _load_into(params, data, "params")
     rest = _load_into(rest, data, "rest")
