@@ -181,9 +181,15 @@ def _read_tensors(folder: str, paths: list[str]) -> dict[str, np.ndarray]:
     return tensors
 
 
+# model fields config.json may change after export: read-out rules applied to the network's
+# outputs, not trained (the size rule: no loss sees the size; docs/evaluation.md "The size rule")
+READOUT_FIELDS = frozenset({"size_from"})
+
+
 def _same_network(folder: str, model: dict, path: str) -> None:
     """config.json's `model` section is the one exported (kept in the checksummed file's
-    header): a field that changes no shape (e.g. num_keypoints) would change the outputs."""
+    header): a field that changes no shape (e.g. num_keypoints) would change the outputs.
+    `READOUT_FIELDS` are exempt (and still validated as config values when the model is built)."""
     from safetensors import safe_open
 
     with safe_open(path, "numpy") as f:
@@ -192,7 +198,9 @@ def _same_network(folder: str, model: dict, path: str) -> None:
         raise _fail(folder, f"{os.path.basename(path)} does not record the network it was "
                             "exported with")  # fmt: skip
     for key in sorted(set(exported) | set(model)):
-        if key != "dinov2_weights" and exported.get(key) != model.get(key):
+        if key == "dinov2_weights" or key in READOUT_FIELDS:
+            continue
+        if exported.get(key) != model.get(key):
             raise _fail(folder, f"{CONFIG_FILE} has model.{key}={model.get(key)!r}, but the "
                                 f"weights were exported with {exported.get(key)!r}")  # fmt: skip
 

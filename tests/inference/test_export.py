@@ -176,6 +176,29 @@ def test_config_that_does_not_fit_the_file_is_one_line(exported, tmp_path):
         assert "\n" not in str(err.value) and cases[name] in str(err.value)
 
 
+def test_the_size_rule_of_an_export_can_be_changed_in_its_config(exported, reference, tmp_path):
+    # the size is read off the outputs after the fit (no loss sees it), so config.json may pick
+    # another rule for the same weights; every other output stays bitwise, a bad rule is refused
+    folder, _ = exported
+    copy = str(tmp_path / "rule")
+    shutil.copytree(folder, copy)
+    cfg_path = os.path.join(copy, "config.json")
+    cfg = json.load(open(cfg_path))
+    before = cfg["model"]["size_from"]
+    cfg["model"]["size_from"] = "completion" if before != "completion" else "nocs"
+    json.dump(cfg, open(cfg_path, "w"))
+    out = Predictor.from_pretrained(copy, batch_size=2)(INPUTS)
+    for name, want in reference.items():
+        if name == "size":
+            assert not np.allclose(out[name], want, rtol=1e-3)
+        else:
+            assert want.tobytes() == out[name].tobytes(), name
+    cfg["model"]["size_from"] = "box"
+    json.dump(cfg, open(cfg_path, "w"))
+    with pytest.raises(ValueError, match="size_from"):
+        load_pretrained(copy)
+
+
 def test_damaged_file_and_missing_dinov2_are_refused(exported, tmp_path):
     folder = str(tmp_path / "damaged")
     shutil.copytree(exported[0], folder)
