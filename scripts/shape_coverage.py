@@ -23,7 +23,9 @@ from compose_jax.evaluators.breakdown import read_records
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", required=True, help="mesh folder (a sub-folder per category)")
-    ap.add_argument("--instances", default="", help="instances_plain.jsonl of bin/evaluate on the folder")
+    ap.add_argument(
+        "--instances", default="", help="instances_plain.jsonl of bin/evaluate on the folder"
+    )
     ap.add_argument("--family_count", type=int, default=200, help="procedural shapes per category")
     ap.add_argument("--family", default="base", choices=SHAPE_FAMILIES, help="procedural family")
     ap.add_argument("--out", default="", help="write the markdown here instead of stdout")

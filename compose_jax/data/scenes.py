@@ -177,8 +177,9 @@ def _layout(rng, split_id, num_shapes, min_objects, max_objects, shape_source=No
     if shape_source is None:
         cats = rng.integers(0, len(CATEGORIES), n)
         shapes = [
-            cached_shape(int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))),
-                         shape_family)
+            cached_shape(
+                int(c), shape_instance_id(split_id, int(rng.integers(num_shapes))), shape_family
+            )
             for c in cats
         ]
     else:

@@ -230,7 +230,9 @@ def breakdown_markdown(records: Sequence[InstanceRecord], title: str = "") -> st
         edges = VISIBLE_BUCKETS
         for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
             last = k == len(edges) - 2
-            sel = [r for r in vis if lo <= r.visible and (r.visible <= hi if last else r.visible < hi)]
+            sel = [
+                r for r in vis if lo <= r.visible and (r.visible <= hi if last else r.visible < hi)
+            ]
             lines.append(_rate_row(f"{lo:.2f}-{hi:.2f}", sel))
         border = [r for r in vis if r.border]
         if border:

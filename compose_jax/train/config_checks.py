@@ -94,7 +94,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     validate_input_cloud(config)
     family = d.get("shape_family", "base")
     if family not in SHAPE_FAMILIES:
-        raise ConfigError(f"config.data.shape_family must be one of {SHAPE_FAMILIES}, got {family!r}")
+        raise ConfigError(
+            f"config.data.shape_family must be one of {SHAPE_FAMILIES}, got {family!r}"
+        )
     validate_optim(config)
     validate_loss(config)
     for name, low in (

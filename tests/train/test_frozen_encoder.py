@@ -18,8 +18,8 @@ from test_configs import CONFIGS, parse
 from compose_jax import models, ops, train
 from compose_jax.checkpoint import Checkpointer, checkpoint_dir
 from compose_jax.models import dinov2
-from compose_jax.train.state import state_to_tree
 from compose_jax.train.checks import _with_weights_identity
+from compose_jax.train.state import state_to_tree
 
 pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarning")
 
