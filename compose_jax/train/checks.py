@@ -137,6 +137,8 @@ def _check_same_model(config_dict: dict, workdir: str) -> None:
     if found is None:
         return
     saved, source = found
+    from compose_jax.inference.pretrained import READOUT_FIELDS  # size_from: no loss sees it
+
     old, new = _canonical_model(saved.get("model", {})), _canonical_model(config_dict["model"])
     # a field the saved run did not know yet (or one since removed) counts at its default
     defaults = _canonical_model(json.loads(json.dumps(dataclasses.asdict(ComPoseConfig()))))
@@ -149,7 +151,7 @@ def _check_same_model(config_dict: dict, workdir: str) -> None:
     diff = [
         change(f"model.{k}", old.get(k, defaults.get(k)), new.get(k, defaults.get(k)))
         for k in sorted(set(old) | set(new))
-        if old.get(k, defaults.get(k)) != new.get(k, defaults.get(k))
+        if k not in READOUT_FIELDS and old.get(k, defaults.get(k)) != new.get(k, defaults.get(k))
     ]
     o_old, o_new = _optim_structure(saved.get("optim", {})), _optim_structure(config_dict["optim"])
     diff += [change(f"optim {k}", o_old[k], o_new[k]) for k in o_old if o_old[k] != o_new[k]]
