@@ -181,16 +181,13 @@ def _read_tensors(folder: str, paths: list[str]) -> dict[str, np.ndarray]:
     return tensors
 
 
-# model fields config.json may change after export: read-out rules applied to the network's
-# outputs, not trained (the size rule: no loss sees the size; docs/evaluation.md "The size rule")
-READOUT_FIELDS = frozenset({"size_from"})
-
-
 def _same_network(folder: str, model: dict, path: str) -> None:
     """config.json's `model` section is the one exported (kept in the checksummed file's
     header): a field that changes no shape (e.g. num_keypoints) would change the outputs.
     `READOUT_FIELDS` are exempt (and still validated as config values when the model is built)."""
     from safetensors import safe_open
+
+    from compose_jax.models.config import READOUT_FIELDS
 
     with safe_open(path, "numpy") as f:
         exported = json.loads((f.metadata() or {}).get("model", "null"))

@@ -16,6 +16,9 @@ from compose_jax.models._matmul import MATMUL_DTYPES
 COMPLETION_STRATEGIES = ("progressive", "static_query", "pointr", "adapointr", "partial_instance")
 NOCS_HEADS = ("regression", "bins")
 SIZE_SOURCES = ("completion", "nocs", "completion_scaled", "nocs_scaled", "trimmed_scaled")
+# fields that only pick how outputs are read off the network, never what it trained: an export's
+# config.json and a resumed run may change them (no loss sees the size; docs/evaluation.md)
+READOUT_FIELDS = frozenset({"size_from"})
 # dinov2_variant: a released model (dinov2.dinov2_config names) or "file" (the file's own config)
 DINOV2_VARIANTS = (*DINOV2_NAMES, "file")
 DINOV2_PATCH = 14

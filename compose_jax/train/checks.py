@@ -13,6 +13,7 @@ import ml_collections
 
 from compose_jax.checkpoint import checkpoint_dir, stored_config
 from compose_jax.models import ComPoseConfig, canonical_image_encoder
+from compose_jax.models.config import READOUT_FIELDS
 from compose_jax.train.config import ConfigError, upgrade_config_dict, validate_config
 
 __all__ = ["check_run"]
@@ -137,8 +138,6 @@ def _check_same_model(config_dict: dict, workdir: str) -> None:
     if found is None:
         return
     saved, source = found
-    from compose_jax.inference.pretrained import READOUT_FIELDS  # size_from: no loss sees it
-
     old, new = _canonical_model(saved.get("model", {})), _canonical_model(config_dict["model"])
     # a field the saved run did not know yet (or one since removed) counts at its default
     defaults = _canonical_model(json.loads(json.dumps(dataclasses.asdict(ComPoseConfig()))))
